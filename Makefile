@@ -1,0 +1,27 @@
+# `make test` builds .venv from the pinned lock file (once) and runs the test suite on the CPU.
+PY ?= python3
+VENV := .venv
+VPY := $(VENV)/bin/python
+export HF_HUB_OFFLINE := 1
+export TRANSFORMERS_OFFLINE := 1
+export TF_CPP_MIN_LOG_LEVEL := 2
+
+.PHONY: venv test stats clean
+
+$(VENV)/.installed: requirements.lock pyproject.toml
+	$(PY) -m venv $(VENV)
+	$(VPY) -m pip install -q --upgrade pip
+	$(VPY) -m pip install -q -r requirements.lock
+	$(VPY) -m pip install -q --no-deps --no-build-isolation -e .
+	touch $@
+
+venv: $(VENV)/.installed
+
+test: venv
+	$(VPY) -m pytest tests
+
+stats: venv
+	for c in semanticvla semanticvla_lite openvla_oft; do $(VPY) -m bench.model_stats --config configs/$$c.py; done
+
+clean:
+	rm -rf $(VENV) .jax_cache .pytest_cache
