@@ -1,0 +1,28 @@
+"""Scaled dot-product attention shared by every transformer in the model.
+
+One place decides the kernel: `implementation=None` lets XLA pick (fused on GPU where it can),
+'cudnn' forces cuDNN flash attention (bf16/fp16 on GPU), 'xla' the plain einsum path.
+Logits and softmax are computed in fp32 whatever the input dtype.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def dot_product_attention(
+    query: jax.Array,
+    key: jax.Array,
+    value: jax.Array,
+    mask: jax.Array | None = None,
+    implementation: str | None = None,
+) -> jax.Array:
+    """query [B, T, N, H], key/value [B, S, K, H] (K divides N: grouped KV heads), mask bool
+    broadcastable to [B, N, T, S] (True = attend) -> [B, T, N, H]."""
+    if query.shape[2] % key.shape[2]:
+        raise ValueError(f"{query.shape[2]} query heads are not a multiple of {key.shape[2]} KV heads")
+    if implementation == "cudnn" and mask is not None:
+        # cuDNN takes an additive bias rather than an arbitrary boolean mask.
+        bias = jnp.where(mask, 0.0, jnp.finfo(query.dtype).min / 2).astype(query.dtype)
+        return jax.nn.dot_product_attention(query, key, value, bias=bias, implementation="cudnn")
+    return jax.nn.dot_product_attention(query, key, value, mask=mask, implementation=implementation)

@@ -1,0 +1,148 @@
+"""Llama-2 decoder in HF transformers' layout (`embed_tokens`, `layers_{i}/{self_attn/{q,k,v,o}_proj,
+mlp/{gate,up,down}_proj, input_layernorm, post_attention_layernorm}`, `norm`, `lm_head`).
+
+RoPE (rotate-half convention, as HF), RMSNorm, optional grouped KV heads. The decoder takes input
+embeddings and a boolean mask from `masks.attention_mask`, since the policy builds its own multimodal
+sequence. `remat` rematerialises each layer in the backward pass.
+"""
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from svla_jax.models.attention import dot_product_attention
+from svla_jax.models.lora import NO_LORA, Dense, LoRAConfig
+
+
+@dataclasses.dataclass(frozen=True)
+class LlamaConfig:
+    vocab_size: int = 32064
+    width: int = 4096
+    depth: int = 32
+    num_heads: int = 32
+    num_kv_heads: int = 32
+    mlp_dim: int = 11008
+    rope_theta: float = 10000.0
+    norm_eps: float = 1e-5
+
+    def __post_init__(self):
+        if self.width % self.num_heads or self.num_heads % self.num_kv_heads:
+            raise ValueError(f"width {self.width}, num_heads {self.num_heads}, num_kv_heads "
+                             f"{self.num_kv_heads}: need width % heads == 0 and heads % kv_heads == 0")
+
+    @property
+    def head_dim(self) -> int:
+        return self.width // self.num_heads
+
+
+def llama2_7b(vocab_size: int = 32064) -> LlamaConfig:
+    """OpenVLA's Llama-2-7B (vocabulary padded to 32064)."""
+    return LlamaConfig(vocab_size=vocab_size)
+
+
+class RMSNorm(nn.Module):
+    eps: float = 1e-5
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        weight = self.param("weight", nn.initializers.ones, (x.shape[-1],), jnp.float32)
+        x32 = x.astype(jnp.float32)
+        normed = x32 * jax.lax.rsqrt(jnp.mean(x32 * x32, axis=-1, keepdims=True) + self.eps)
+        return weight.astype(self.dtype) * normed.astype(self.dtype)
+
+
+def apply_rope(x: jax.Array, positions: jax.Array, theta: float) -> jax.Array:
+    """x [B, T, N, H], positions int [B, T] -> x rotated (HF rotate_half convention)."""
+    head_dim = x.shape[-1]
+    inv_freq = 1.0 / (theta ** (jnp.arange(0, head_dim, 2, dtype=jnp.float32) / head_dim))
+    freqs = positions.astype(jnp.float32)[..., None] * inv_freq  # [B, T, H/2]
+    angles = jnp.concatenate([freqs, freqs], axis=-1)[:, :, None, :]
+    x1, x2 = jnp.split(x.astype(jnp.float32), 2, axis=-1)
+    rotated = jnp.concatenate([-x2, x1], axis=-1)
+    return (x.astype(jnp.float32) * jnp.cos(angles) + rotated * jnp.sin(angles)).astype(x.dtype)
+
+
+class LlamaAttention(nn.Module):
+    config: LlamaConfig
+    lora: LoRAConfig = NO_LORA
+    dtype: Any = jnp.float32
+    attention_impl: str | None = None
+
+    @nn.compact
+    def __call__(self, x, mask, positions):
+        c = self.config
+        batch, length, _ = x.shape
+        dense = lambda features, name: Dense(features, use_bias=False, lora=self.lora, dtype=self.dtype, name=name)
+        q = dense(c.num_heads * c.head_dim, "q_proj")(x).reshape(batch, length, c.num_heads, c.head_dim)
+        k = dense(c.num_kv_heads * c.head_dim, "k_proj")(x).reshape(batch, length, c.num_kv_heads, c.head_dim)
+        v = dense(c.num_kv_heads * c.head_dim, "v_proj")(x).reshape(batch, length, c.num_kv_heads, c.head_dim)
+        q, k = apply_rope(q, positions, c.rope_theta), apply_rope(k, positions, c.rope_theta)
+        out = dot_product_attention(q, k, v, mask, self.attention_impl)
+        return dense(c.width, "o_proj")(out.reshape(batch, length, c.num_heads * c.head_dim))
+
+
+class LlamaMLP(nn.Module):
+    config: LlamaConfig
+    lora: LoRAConfig = NO_LORA
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, x):
+        dense = lambda features, name: Dense(features, use_bias=False, lora=self.lora, dtype=self.dtype, name=name)
+        gate = dense(self.config.mlp_dim, "gate_proj")(x)
+        up = dense(self.config.mlp_dim, "up_proj")(x)
+        return dense(self.config.width, "down_proj")(nn.silu(gate) * up)
+
+
+class LlamaLayer(nn.Module):
+    config: LlamaConfig
+    lora: LoRAConfig = NO_LORA
+    dtype: Any = jnp.float32
+    attention_impl: str | None = None
+
+    @nn.compact
+    def __call__(self, x, mask, positions):
+        c = self.config
+        attn = LlamaAttention(c, self.lora, self.dtype, self.attention_impl, name="self_attn")
+        x = x + attn(RMSNorm(c.norm_eps, self.dtype, name="input_layernorm")(x), mask, positions)
+        mlp = LlamaMLP(c, self.lora, self.dtype, name="mlp")
+        return x + mlp(RMSNorm(c.norm_eps, self.dtype, name="post_attention_layernorm")(x))
+
+
+class Llama(nn.Module):
+    config: LlamaConfig
+    lora: LoRAConfig = NO_LORA
+    dtype: Any = jnp.float32
+    attention_impl: str | None = None
+    remat: bool = False
+
+    def setup(self):
+        c = self.config
+        layer = nn.remat(LlamaLayer, static_argnums=()) if self.remat else LlamaLayer
+        self.embed_tokens = nn.Embed(c.vocab_size, c.width, embedding_init=nn.initializers.normal(0.02))
+        self.layers = [layer(c, self.lora, self.dtype, self.attention_impl) for _ in range(c.depth)]
+        self.norm = RMSNorm(c.norm_eps, self.dtype)
+        self.lm_head = Dense(c.vocab_size, use_bias=False, lora=self.lora, dtype=self.dtype)
+
+    def embed(self, token_ids: jax.Array) -> jax.Array:
+        """int [B, T] -> [B, T, D] in the compute dtype."""
+        return self.embed_tokens(token_ids).astype(self.dtype)
+
+    def __call__(self, inputs_embeds: jax.Array, mask: jax.Array, positions: jax.Array) -> jax.Array:
+        """inputs_embeds [B, T, D], mask bool [B, 1, T, T], positions int [B, T] -> final hidden [B, T, D]."""
+        x = inputs_embeds.astype(self.dtype)
+        for layer in self.layers:
+            x = layer(x, mask, positions)
+        hidden = self.norm(x)
+        if self.is_initializing():
+            self.logits(hidden)
+        return hidden
+
+    def logits(self, hidden: jax.Array) -> jax.Array:
+        """[B, T, D] -> [B, T, vocab]."""
+        return self.lm_head(hidden)
