@@ -8,12 +8,14 @@ Layout of DIR:
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import pathlib
 import re
 from typing import Any, Mapping, Sequence
 
 import flax
+import jax
 import numpy as np
 
 PARAMS_DIR = "params"
@@ -21,6 +23,7 @@ CONFIG_FILE = "port_config.json"
 # Ported leaves the policy's param tree does not have, by design: the policy takes DINOv2 features
 # before the final LayerNorm, so `dino/norm` exists only in the plain tower (kept for --verify).
 POLICY_UNUSED = (r"dino/norm/.*",)
+WRITE_CHUNK_BYTES = 64 * 2**20  # zarr chunk size: bounds the per-write encode buffers
 
 
 def save_ported(out: str | pathlib.Path, flat: dict[str, np.ndarray], meta: dict) -> pathlib.Path:
@@ -32,11 +35,28 @@ def save_ported(out: str | pathlib.Path, flat: dict[str, np.ndarray], meta: dict
     if (out / PARAMS_DIR).exists():
         raise FileExistsError(f"{out / PARAMS_DIR} already exists; choose an empty --out directory")
     tree = flax.traverse_util.unflatten_dict({tuple(k.split("/")): v for k, v in flat.items()})
-    checkpointer = ocp.StandardCheckpointer()
-    checkpointer.save(out / PARAMS_DIR, tree)
-    checkpointer.wait_until_finished()
+    save_args = jax.tree.map(lambda _: ocp.SaveArgs(chunk_byte_size=WRITE_CHUNK_BYTES), tree)
+    # Memory: Orbax's numpy handler deep-copies every host array before an async write, and OCDBT buffers
+    # the written chunks; either doubles the resident set of a 15 GB port. The arrays here are private
+    # and never modified, so they are written in place, into a plain zarr (non-OCDBT) PyTree checkpoint.
+    handler = ocp.StandardCheckpointHandler(use_ocdbt=False)
+    with _numpy_written_in_place():
+        ocp.Checkpointer(handler).save(out / PARAMS_DIR, args=ocp.args.StandardSave(tree, save_args=save_args))
     (out / CONFIG_FILE).write_text(json.dumps(meta, indent=1, sort_keys=True))
     return out
+
+
+@contextlib.contextmanager
+def _numpy_written_in_place():
+    from orbax.checkpoint import type_handlers
+
+    previous = type_handlers.get_type_handler(np.ndarray)
+    type_handlers.register_type_handler(np.ndarray, type_handlers.NumpyHandler(deepcopy_host_arrays=False),
+                                        override=True)
+    try:
+        yield
+    finally:
+        type_handlers.register_type_handler(np.ndarray, previous, override=True)
 
 
 def load_ported(directory: str | pathlib.Path) -> tuple[dict, dict]:
@@ -82,9 +102,10 @@ def merge_into(params: Mapping[str, Any], ported: Mapping[str, Any], unused_ok: 
         if path not in target:
             if any(s.fullmatch(path) for s in skip):
                 continue
-            near = sorted(p for p in target if p.split("/")[0] == path.split("/")[0])[:5]
-            errors.append(f"ported {path} has no place in the model (same sub-model holds e.g. {near}); the model "
-                          f"config differs from the checkpoint's")
+            parent = path.rsplit("/", 2)[0]
+            near = sorted(p for p in target if p.startswith(parent + "/"))[:6]
+            errors.append(f"ported {path} has no place in the model (under {parent}/ it has {near}); the model "
+                          f"config differs from the checkpoint's (e.g. layer_scale, map_head, LoRA rank)")
             continue
         if tuple(np.shape(value)) != tuple(np.shape(target[path])):
             errors.append(f"{path}: ported shape {tuple(np.shape(value))} != model shape {tuple(np.shape(target[path]))}")

@@ -175,6 +175,9 @@ def llama_config_from(hf: Mapping | None, shapes: Mapping[str, tuple], overrides
     else:
         vocab, width = shapes["embed_tokens.weight"]
         heads = overrides.get("num_heads", width // LLAMA_HEAD_DIM)
+        if not heads or width % heads:
+            raise PortError(f"{where}: no config.json with the head count, and width {width} is not a multiple of "
+                            f"Llama-2's head size {LLAMA_HEAD_DIM}: pass --set {where}.num_heads=N")
         values = dict(vocab_size=vocab, width=width, depth=_count(shapes, r"layers\.(\d+)\.input_layernorm\.weight"),
                       num_heads=heads, num_kv_heads=shapes["layers.0.self_attn.k_proj.weight"][0] // (width // heads),
                       mlp_dim=shapes["layers.0.mlp.gate_proj.weight"][0], rope_theta=10000.0, norm_eps=1e-5)
@@ -282,15 +285,21 @@ def spec_hf_siglip(src, overrides, **_) -> FormatSpec:
     source = open_source(src)
     keys = source.keys
     table, expected, fills, configs = list(tables.SIGLIP_CONTRASTIVE), {}, [], {}
-    if any(k.startswith("vision_model.") for k in keys):
+    # SiglipModel stores vision_model.* and text_model.*; transformers 5 saves the single-tower models
+    # (SiglipVisionModel / SiglipTextModel) without that prefix.
+    bare = "" if hf["model_type"] != "siglip" and not any(k.startswith(("vision_model.", "text_model.")) for k in keys) \
+        else None
+    vision_prefix = bare if bare is not None and hf["model_type"] == "siglip_vision_model" else "vision_model."
+    text_prefix = bare if bare is not None and hf["model_type"] == "siglip_text_model" else "text_model."
+    if hf["model_type"] != "siglip_text_model" and any(k.startswith(vision_prefix) for k in keys):
         config = _siglip_vision_config(hf.get("vision_config", hf), overrides.get("siglip", {}))
-        table += prefixed(tables.HF_SIGLIP_VISION, "vision_model.", "siglip/")
+        table += prefixed(tables.HF_SIGLIP_VISION, vision_prefix, "siglip/")
         expected.update(vit_shapes(config, "siglip/"))
         fills.append("siglip")
         configs["siglip"] = _asdict(config)
-    if any(k.startswith("text_model.") for k in keys):
+    if hf["model_type"] != "siglip_vision_model" and any(k.startswith(text_prefix) for k in keys):
         config = _siglip_text_config(hf.get("text_config", hf), overrides.get("siglip_text", {}))
-        table += prefixed(tables.HF_SIGLIP_TEXT, "text_model.", "siglip_text/")
+        table += prefixed(tables.HF_SIGLIP_TEXT, text_prefix, "siglip_text/")
         expected.update(text_shapes(config, "siglip_text/"))
         fills.append("siglip_text")
         configs["siglip_text"] = _asdict(config)

@@ -201,3 +201,15 @@ class FusedMLPProjector(nn.Module):
 
     def forward(self, x):
         return self.fc3(self.act_fn2(self.fc2(self.act_fn1(self.fc1(x)))))
+
+
+def randomize_(module: nn.Module, std: float = 0.1, seed: int = 0) -> nn.Module:
+    """Overwrites every parameter with N(0, std^2) (LayerNorm / RMSNorm / LayerScale weights: 1 + N(0, std^2)),
+    so a parity test exercises every weight at a scale where a mistake shows (fresh inits are near-zero)."""
+    generator = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for name, param in module.named_parameters():
+            noise = torch.randn(param.shape, generator=generator) * std
+            is_gain = param.ndim == 1 and any(s in name for s in ("norm", "ls1", "ls2", "layer_scale", "ffn.0"))
+            param.copy_((1.0 + noise) if is_gain and name.endswith(("weight", "gamma", "lambda1")) else noise)
+    return module

@@ -159,7 +159,10 @@ def verify(result, src: str, seed: int = 0, batch: int = 2) -> dict[str, Any]:
         if fmt == "hf-siglip":
             import transformers
 
-            model = transformers.AutoModel.from_pretrained(src_path, dtype=torch.float32).eval()
+            model_type = json.loads((src_path / "config.json").read_text())["model_type"]
+            cls = {"siglip": transformers.SiglipModel, "siglip_vision_model": transformers.SiglipVisionModel,
+                   "siglip_text_model": transformers.SiglipTextModel}[model_type]
+            model = cls.from_pretrained(src_path, dtype=torch.float32).eval()
             if "siglip" in meta["fills"]:
                 vision = getattr(model, "vision_model", model)
                 vit("siglip", lambda px: (lambda o: {"tokens": o.last_hidden_state, "pooled": o.pooler_output})(
