@@ -17,8 +17,11 @@ $(VENV)/.installed: requirements.lock pyproject.toml
 
 venv: $(VENV)/.installed
 
+# Physics (MJX) tests run in their own process with XLA's optimisations on (see tests/conftest.py).
+SIM_TESTS := $(wildcard tests/test_sim_*.py)
 test: venv
-	$(VPY) -m pytest tests
+	$(VPY) -m pytest tests $(addprefix --ignore=,$(SIM_TESTS))
+	$(if $(SIM_TESTS),SVLA_XLA_OPTIMIZE=1 $(VPY) -m pytest $(SIM_TESTS))
 
 stats: venv
 	for c in semanticvla semanticvla_lite openvla_oft; do $(VPY) -m bench.model_stats --config configs/$$c.py; done

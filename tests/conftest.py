@@ -7,7 +7,12 @@ os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 os.environ.setdefault("CUDA_VISIBLE_DEVICES", "")
 _flags = os.environ.get("XLA_FLAGS", "")
-for flag in ("--xla_force_host_platform_device_count=8", "--xla_cpu_use_fusion_emitters=false"):
+_wanted = ["--xla_force_host_platform_device_count=8", "--xla_cpu_use_fusion_emitters=false"]
+if os.environ.get("SVLA_XLA_OPTIMIZE", "0") != "1":
+    # Tiny models: compile time dominates, so skip XLA's expensive CPU optimisations (~4x faster
+    # compiles). Physics tests, whose run time matters, run with SVLA_XLA_OPTIMIZE=1 (see Makefile).
+    _wanted += ["--xla_backend_optimization_level=0", "--xla_llvm_disable_expensive_passes=true"]
+for flag in _wanted:
     if flag.split("=")[0] not in _flags:
         _flags += " " + flag
 os.environ["XLA_FLAGS"] = _flags.strip()

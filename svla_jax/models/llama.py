@@ -139,7 +139,8 @@ class Llama(nn.Module):
         for layer in self.layers:
             x = layer(x, mask, positions)
         hidden = self.norm(x)
-        if self.is_initializing():
+        if self.is_initializing():  # create the embedding and LM head too, so the tree matches checkpoints
+            self.embed(jnp.zeros((1, 1), jnp.int32))
             self.logits(hidden)
         return hidden
 

@@ -1,0 +1,51 @@
+"""jit(grad(loss)) for the tiny variant of every config (and its output shape); frozen parameters get exactly zero gradient,
+trainable ones a nonzero one."""
+import flax
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from svla_jax.models.action_heads import l1_loss
+from svla_jax.trainable import trainable_mask
+
+from model_helpers import CONFIG_FILES, tiny
+
+
+def _with_nonzero_lora_b(params):
+    # A fresh adapter has lora_b = 0, which makes d loss / d lora_a exactly zero: give lora_b values
+    # so that every trainable leaf is expected to receive gradient.
+    flat = flax.traverse_util.flatten_dict(params)
+    for i, path in enumerate(sorted(flat)):
+        if path[-1] == "lora_b":
+            flat[path] = 0.05 * jax.random.normal(jax.random.PRNGKey(i), flat[path].shape)
+    return flax.traverse_util.unflatten_dict(flat)
+
+
+@pytest.mark.parametrize("name", CONFIG_FILES)
+def test_grad_runs_and_respects_freezing(name):
+    _, model_config, model, params, batch = tiny(name)
+    params = _with_nonzero_lora_b(params)
+
+    def loss_and_actions(p, b, key):
+        actions = model.apply({"params": p}, b, train=True, rngs={"noise": key})
+        return l1_loss(actions, b["actions"]), actions
+
+    grad_fn = jax.jit(jax.value_and_grad(loss_and_actions, has_aux=True))
+    (loss, actions), grads = grad_fn(params, batch, jax.random.PRNGKey(0))
+    assert actions.shape == (2, model_config.action_chunk, 7) and np.isfinite(np.asarray(actions)).all()
+    assert np.isfinite(float(loss)) and float(loss) > 0
+    flat_grads = flax.traverse_util.flatten_dict(grads)
+    mask = flax.traverse_util.flatten_dict(trainable_mask(params, model_config))
+    assert any(path[0] == "siglip_text" for path in flat_grads) == ("id" in (model_config.dino_pruner,
+                                                                         model_config.siglip_pruner))
+    for path, grad in flat_grads.items():
+        grad = np.asarray(grad)
+        assert np.isfinite(grad).all(), path
+        if path[0] == "siglip_text":
+            assert not grad.any(), f"frozen {'/'.join(path)} got gradient"
+        elif mask[path]:
+            assert np.abs(grad).max() > 0, f"trainable {'/'.join(path)} got no gradient"
+    trainable = [p for p, m in mask.items() if m]
+    assert trainable and not any(p[0] == "siglip_text" for p in trainable)
+    assert all(p[-1].startswith("lora_") for p in trainable if p[0] in ("llm", "dino", "siglip"))
