@@ -538,20 +538,23 @@ def _keep_targets(keys, keep_table):
 
 
 def _lora_deltas(adapter: TensorSource, base_key_of: dict[str, str], scale: float) -> dict[str, tuple[str, str, float]]:
+    from svla_jax.port.mapping import template_regex
+
+    module_regexes = [template_regex(template) for template in base_key_of]
     deltas, unknown = {}, []
     for key in adapter.keys:
         if not key.endswith(".lora_A.weight"):
             if not key.endswith(".lora_B.weight"):
                 unknown.append(key)
             continue
-        module = key[len(PEFT_PREFIX): -len(".lora_A.weight")] if key.startswith(PEFT_PREFIX) else None
-        if module not in base_key_of:
+        module = key[len(PEFT_PREFIX): -len(".lora_A.weight")] if key.startswith(PEFT_PREFIX) else ""
+        if not any(regex.fullmatch(module) for regex in module_regexes):
             unknown.append(key)
             continue
         b_key = key.replace(".lora_A.weight", ".lora_B.weight")
         if b_key not in adapter:
             raise PortError(f"adapter has {key} but not {b_key}")
-        deltas[base_key_of[module]] = (key, b_key, scale)
+        deltas[f"{module}.weight"] = (key, b_key, scale)
     if unknown:
         raise PortError(f"adapter keys that adapt no Linear of the OpenVLA table: {unknown[:10]}")
     return deltas
