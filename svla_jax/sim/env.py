@@ -1,0 +1,168 @@
+"""A LIBERO task as a pure-functional MJX (impl='warp') environment.
+
+`reset(index_or_key) -> State` and `step(state, action) -> State` are pure and vmappable
+(brax / mujoco_playground style). The mjx.Model is closed over, never passed as an argument.
+Batched rollouts: `lax.scan` over `vmap(step)`, with `num_worlds` given at construction because
+MJX-warp sizes one contact buffer for all worlds.
+
+One control step (20 Hz) = `substeps` (25) physics steps of 2 ms, as robosuite runs it: the OSC
+goal is set once from the state at the start of the step; every substep recomputes the OSC
+torques and the gripper ramp from the current state, then steps the physics.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from mujoco import mjx
+
+from svla_jax.sim import bddl_goal, controller, osc
+from svla_jax.sim.scene import Scene
+
+ACTION_DIM = 7  # LIBERO: 3 position delta, 3 axis-angle delta (both normalized to [-1, 1]), gripper
+
+
+class State(NamedTuple):
+    """One world's (or, with leading axes, a batch's) environment state."""
+
+    data: mjx.Data  # physics, forwarded at the current qpos/qvel
+    goal_ori: jnp.ndarray  # (3, 3) OSC orientation goal, kept across zero-rotation commands
+    finger_action: jnp.ndarray  # (2,) robosuite's ramped normalized finger command
+    step: jnp.ndarray  # () int32 control steps since reset
+    bad_action: jnp.ndarray  # () bool: a non-finite action was received (and replaced by zeros)
+    stale_controller: jnp.ndarray  # () bool: next step uses robosuite's cached reset-pose arm state
+
+
+def _axis_angle_from_wxyz(quat: jnp.ndarray) -> jnp.ndarray:
+    """(4,) wxyz quaternion -> (3,) axis * angle, as robosuite's quat2axisangle on the xyzw form."""
+    w = jnp.clip(quat[0], -1.0, 1.0)
+    den = jnp.sqrt(1.0 - w * w)
+    return jnp.where(den > 1e-7, quat[1:] * 2.0 * jnp.arccos(w) / jnp.where(den > 1e-7, den, 1.0), 0.0)
+
+
+class Env:
+    """See module docstring. Build with `svla_jax.sim.make_env`."""
+
+    def __init__(self, scene: Scene, num_worlds: int = 1, contacts_per_world: int = 256,
+                 constraints_per_world: int = 1024):
+        self.scene = scene
+        self.meta = scene.meta
+        self.num_worlds = int(num_worlds)
+        self.mj_model = scene.mj_model
+        self.mx = mjx.put_model(scene.mj_model, impl="warp")
+        self.substeps = int(self.meta["substeps"])
+        self.robot = controller.indices_from_meta(self.meta, scene.mj_model)
+        self.osc_params = osc.params_from_meta(self.meta["osc"])
+        self.goal = self.meta["goal"]
+        self.init_states = jnp.asarray(scene.init_states, jnp.float32)  # (N, 1 + nq + nv)
+        self._contacts = contacts_per_world * self.num_worlds
+        self._constraints = constraints_per_world
+        self._forward = lambda d: mjx.forward(self.mx, d)
+        snap = self.meta["osc"]["reset_arm_state"]
+        self._reset_arm = {k: jnp.asarray(v, jnp.float32) for k, v in snap.items()}
+
+    @property
+    def num_init_states(self) -> int:
+        return int(self.init_states.shape[0])
+
+    # ------------------------------------------------------------------ reset
+
+    def reset(self, index_or_key) -> State:
+        """State at a packaged initial state: an int index, or a PRNG key choosing one uniformly.
+
+        Vmappable over the argument; for more than one world, build the env with num_worlds.
+        """
+        index_or_key = jnp.asarray(index_or_key) if not isinstance(index_or_key, jax.Array) else index_or_key
+        if jnp.issubdtype(index_or_key.dtype, jax.dtypes.prng_key) or index_or_key.shape == (2,):
+            index = jax.random.randint(index_or_key, (), 0, self.num_init_states)
+        elif index_or_key.shape == () and jnp.issubdtype(index_or_key.dtype, jnp.integer):
+            index = index_or_key
+        else:
+            raise ValueError(f"reset takes an init-state index or a PRNG key, got shape {index_or_key.shape} "
+                             f"dtype {index_or_key.dtype}")
+        flat = self.init_states[jnp.clip(index, 0, self.num_init_states - 1)]
+        nq = self.mj_model.nq
+        data = mjx.make_data(self.mj_model, impl="warp", naconmax=self._contacts, njmax=self._constraints)
+        data = data.replace(time=flat[0], qpos=flat[1:1 + nq], qvel=flat[1 + nq:])
+        data = self._forward(data)
+        return State(data=data, goal_ori=jnp.asarray(self.meta["osc"]["initial_goal_ori"], jnp.float32),
+                     finger_action=jnp.zeros(2, jnp.float32), step=jnp.zeros((), jnp.int32),
+                     bad_action=jnp.zeros((), bool), stale_controller=jnp.ones((), bool))
+
+    # ------------------------------------------------------------------ step
+
+    def step(self, state: State, action: jnp.ndarray) -> State:
+        """One 20 Hz control step with LIBERO's 7-D action (see ACTION_DIM). One world; vmappable.
+
+        A non-finite action is not simulated: it is replaced by zeros and latches
+        state.bad_action, which `check_actions` (and the Env rollout helpers) turn into an error.
+        """
+        action = jnp.asarray(action)
+        if action.shape != (ACTION_DIM,):
+            raise ValueError(f"action must have shape ({ACTION_DIM},) per world (dx, dy, dz, ax, ay, az, gripper), "
+                             f"got {action.shape}; for a batch, vmap step over the leading axis")
+        finite = jnp.all(jnp.isfinite(action))
+        action = jnp.where(finite, action, 0.0).astype(jnp.float32)
+        arm_action, grip_command = action[:6], action[6:]
+        d0 = state.data
+        # robosuite's first step after set_init_state reads the controller's cache of the reset pose
+        # (all but the live gravity/Coriolis term); we reproduce that, then read the live state.
+        stale = state.stale_controller
+        ee_pos = jnp.where(stale, self._reset_arm["ee_pos"], d0.site_xpos[self.robot.eef_site])
+        ee_mat = jnp.where(stale, self._reset_arm["ee_mat"], d0.site_xmat[self.robot.eef_site])
+        goal_pos, goal_ori = osc.set_goal(self.osc_params, arm_action, ee_pos, ee_mat, state.goal_ori)
+
+        def substep(carry, first):
+            d, fingers = carry
+            fingers = controller.gripper_ramp(fingers, grip_command, self.robot.gripper_speed)
+            live = controller.arm_state(self.mx, d, self.robot)
+            cached = live._replace(**self._reset_arm)
+            arm = jax.tree.map(lambda c, x: jnp.where(stale & first, c, x), cached, live)
+            ctrl = controller.actuator_command(arm, self.robot, self.osc_params, goal_pos, goal_ori,
+                                               fingers, self.mj_model.nu)
+            d = mjx.step(self.mx, d.replace(ctrl=ctrl))
+            return (self._forward(d), fingers), None
+
+        firsts = jnp.arange(self.substeps) == 0
+        (data, fingers), _ = jax.lax.scan(substep, (d0, state.finger_action), firsts)
+        return State(data=data, goal_ori=goal_ori, finger_action=fingers, step=state.step + 1,
+                     bad_action=state.bad_action | ~finite, stale_controller=jnp.zeros((), bool))
+
+    # ------------------------------------------------------------------ read-outs
+
+    def observe(self, state: State) -> dict:
+        """Proprioception of one world (vmappable): LIBERO's robot0_* observations.
+
+        eef_pos (3,), eef_axis_angle (3,), gripper_qpos (2,), proprio (8,) = their concatenation
+        (the policies' state input), joint_pos (7,), joint_vel (7,).
+        """
+        d, r = state.data, self.robot
+        eef_pos = d.site_xpos[r.eef_site]
+        axis_angle = _axis_angle_from_wxyz(d.xquat[r.eef_body])
+        gripper_qpos = d.qpos[r.gripper_qpos]
+        return {"eef_pos": eef_pos, "eef_axis_angle": axis_angle, "gripper_qpos": gripper_qpos,
+                "proprio": jnp.concatenate([eef_pos, axis_angle, gripper_qpos]),
+                "joint_pos": d.qpos[r.arm_qpos], "joint_vel": d.qvel[r.arm_dof]}
+
+    def success(self, state: State) -> jnp.ndarray:
+        """(batch...) bool: the task's BDDL goal holds. Call on the whole batch, outside vmap."""
+        return bddl_goal.goal_satisfied(self.goal, state.data, self.mj_model.ngeom)
+
+    def goal_clauses(self, state: State) -> jnp.ndarray:
+        """(batch..., n_clauses) bool: each conjunct of the goal. Outside vmap, like `success`."""
+        return bddl_goal.clause_values(self.goal, state.data, self.mj_model.ngeom)
+
+    def object_positions(self, state: State) -> dict:
+        """{object name: (batch..., 3) body position} for the task's objects and fixtures."""
+        return {name: state.data.xpos[..., i, :] for name, i in self.meta["object_body_ids"].items()}
+
+
+def check_actions(state: State) -> None:
+    """Raise ValueError if any world of `state` was stepped with a non-finite action."""
+    bad = np.asarray(state.bad_action)
+    if bad.any():
+        worlds = np.flatnonzero(bad.reshape(-1)).tolist()
+        raise ValueError(f"non-finite action (NaN or inf) given to world(s) {worlds[:16]}; "
+                         "those steps were not simulated. Check the policy output before env.step.")
