@@ -129,7 +129,8 @@ _LEVELS = np.arange(256, dtype=np.float32) / 255.0
 def color_jitter(image: np.ndarray, brightness: float, contrast: float, saturation: float, hue: float) -> np.ndarray:
     """uint8 [H, W, 3] RGB -> uint8 [H, W, 3]: brightness delta, contrast factor, saturation factor, hue delta (turns)."""
     pixels = image.shape[0] * image.shape[1]
-    histogram = np.concatenate([cv2.calcHist([image], [c], None, [256], [0, 256]) for c in range(3)], axis=1)
+    # [256, 3] counts (reshaped: OpenCV 4 returns [256, 1] per channel, OpenCV 5 [256]).
+    histogram = np.stack([cv2.calcHist([image], [c], None, [256], [0, 256]).reshape(256) for c in range(3)], axis=1)
     bright = np.clip(_LEVELS + np.float32(brightness), 0.0, 1.0)  # [256]
     mean = (histogram * bright[:, None]).sum(axis=0) / pixels  # [3] per-channel mean after brightness
     table = np.clip((bright[:, None] - mean) * np.float32(contrast) + mean, 0.0, 1.0).astype(np.float32)
