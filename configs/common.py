@@ -97,15 +97,16 @@ def tiny(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     m.dino.update(image_size=56, patch_size=7, width=32, depth=2, num_heads=2, mlp_dim=64)
     m.siglip.update(image_size=56, patch_size=7, width=48, depth=2, num_heads=2, mlp_dim=96)
     if m.text is not None:
-        m.text.update(vocab_size=1024, max_len=16, width=48, depth=2, num_heads=2, mlp_dim=96,
+        m.text.update(vocab_size=1024, max_len=24, width=48, depth=2, num_heads=2, mlp_dim=96,
                       projection_dim=48)
     m.llm.update(vocab_size=1024, width=64, depth=2, num_heads=4, num_kv_heads=2, mlp_dim=128)
     if m.dense_fuser_pairs:
-        m.dense_fuser_pairs = [[0, 0], [1, 1]]
+        m.dense_fuser_pairs = [[0, 0]]  # block 0 of 2: a fusion after the last block would feed nothing
     m.dtype = "float32"
     m.lora.update(rank=4, alpha=8.0)
-    config.prompt_len = 12
-    config.text_len = 16
+    # long enough for OpenVLA's prompt template plus the longest LIBERO instruction (word-level tokenizer)
+    config.prompt_len = 40
+    config.text_len = 24
     config.train.global_batch_size = 8
     return config
 

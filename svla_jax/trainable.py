@@ -3,7 +3,7 @@
 With LoRA on: adapters train; the frozen SigLIP text tower and every base weight of the LLM and the
 two ViTs stay fixed; everything else (projectors, pruners' samplers and FiLM, fusers, proprio
 projector, action heads) trains in full. Blocks after a tower's feature block never run, so their
-adapters are frozen too. The first matching rule wins.
+adapters and FiLM layers are frozen too. The first matching rule wins.
 """
 from __future__ import annotations
 
@@ -20,7 +20,9 @@ def freeze_rules(config: SemanticVLAConfig) -> list[tuple[str, bool]]:
     for tower in TOWERS:
         unused = range(config.feature_block(tower) + 1, config.tower(tower).depth)
         if len(unused):
-            rules.append((rf"^{tower}/blocks_({'|'.join(map(str, unused))})/", False))
+            blocks = "|".join(map(str, unused))
+            rules.append((rf"^{tower}/blocks_({blocks})/", False))
+            rules.append((rf"^{tower}_pruner/film_({blocks})/", False))
     rules += [
         (r"/lora_[ab]$", True),
         (r"^(llm|dino|siglip)/", not config.lora.enabled),

@@ -99,6 +99,10 @@ class SemanticVLAConfig:
             if not (0 <= pair[0] <= last[0] and 0 <= pair[1] <= last[1]):
                 raise ValueError(f"dense_fuser_pairs entry {pair} lies outside the blocks used "
                                  f"(DINOv2 0..{last[0]}, SigLIP 0..{last[1]})")
+            for tower, block, stop in zip(TOWERS, pair, last):
+                if block == stop and self.pruner(tower) == "sa":
+                    raise ValueError(f"dense_fuser_pairs entry {pair} fuses after {tower}'s last used block, "
+                                     f"whose patches nothing reads (its SA-Pruner keeps only aggregation tokens)")
         if list(self.dense_fuser_pairs) != sorted(self.dense_fuser_pairs):
             raise ValueError(f"dense_fuser_pairs must be in increasing order, got {self.dense_fuser_pairs}")
 

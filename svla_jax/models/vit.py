@@ -38,7 +38,7 @@ class ViTConfig:
     num_registers: int = 0
     class_token: bool = False
     layer_scale: bool = False
-    gelu_approximate: bool = False  # SigLIP uses tanh-GELU, DINOv2 the exact one
+    gelu_approximate: bool = False  # tanh-GELU (HF SigLIP) or exact (timm towers)
     norm_eps: float = 1e-6
     map_head: bool = False  # SigLIP's attention-pooling head (unused by the policy, kept for porting)
     pixel_mean: Sequence[float] = IMAGENET_MEAN
@@ -67,9 +67,13 @@ def dinov2_large_reg4(image_size: int = 224) -> ViTConfig:
 
 
 def siglip_so400m(image_size: int = 224) -> ViTConfig:
-    """timm vit_so400m_patch14_siglip_224 (~428M parameters with its pooling head)."""
+    """timm vit_so400m_patch14_siglip_224 (~428M parameters with its pooling head).
+
+    timm builds it with its default exact GELU (HF's SiglipVisionModel uses tanh-GELU); OpenVLA loads
+    the timm model, so exact GELU is what its weights were fine-tuned with. HF ports set it per source.
+    """
     return ViTConfig(image_size=image_size, patch_size=14, width=1152, depth=27, num_heads=16, mlp_dim=4304,
-                     gelu_approximate=True, map_head=True, pixel_mean=HALF, pixel_std=HALF)
+                     gelu_approximate=False, map_head=True, pixel_mean=HALF, pixel_std=HALF)
 
 
 def to_unit_range(images: jax.Array) -> jax.Array:
