@@ -1,0 +1,190 @@
+"""Inference latency and throughput of the full-size policies, with a PyTorch eager reference.
+
+    python -m bench.latency [--configs semanticvla,semanticvla_lite,openvla_oft] [--batches 1,8,64]
+                            [--runs 50] [--prompt-len 24] [--torch] [--out results.json]
+
+Random weights in bf16, two 224 px images, K=8. Latency is the median of `--runs` synchronised
+calls after warm-up; throughput is actions/s = batch * K / median time. With --torch, the same
+pipeline shapes run in PyTorch eager in a separate process (timm towers, HF SigLIP text, HF Llama
+on the same sequence length, the same heads) so both are measured on the same machine in one run.
+Each result is printed as one JSON line as soon as it is measured (and appended to --out).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _median_seconds(fn, runs: int, warmup: int = 3) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(runs):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def _config_path(name: str) -> str:
+    """'semanticvla' or 'semanticvla:tiny' -> the config spec."""
+    file, sep, variant = name.partition(":")
+    return os.path.join(ROOT, "configs", f"{file}.py") + sep + variant
+
+
+def _emit(result: dict, out: str | None):
+    line = json.dumps(result)
+    print(line, flush=True)
+    if out:
+        with open(out, "a") as f:
+            f.write(line + "\n")
+
+
+def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attention_impl: str | None, out):
+    import jax
+    import jax.numpy as jnp
+
+    sys.path.insert(0, ROOT)
+    from svla_jax.config_loader import load_config
+    from svla_jax.models import SemanticVLA, SemanticVLAConfig, example_batch, init_params
+
+    overrides = ["model.dtype=bfloat16", f"prompt_len={prompt_len}"]
+    if attention_impl:
+        overrides.append(f"model.attention_impl={attention_impl}")
+    config = load_config(_config_path(name), overrides)
+    model_config = SemanticVLAConfig.from_dict(config.model)
+    model = SemanticVLA(model_config)
+    start = time.time()
+    init_batch = example_batch(model_config, 1, prompt_len, config.text_len)
+    params = jax.jit(lambda k: jax.tree.map(lambda x: x.astype(jnp.bfloat16), init_params(model, k, init_batch)))(
+        jax.random.PRNGKey(0))
+    jax.block_until_ready(params)
+    init_seconds = time.time() - start
+    forward = jax.jit(lambda p, b: model.apply({"params": p}, b))
+    for batch_size in batches:
+        batch = example_batch(model_config, batch_size, prompt_len, config.text_len, key=jax.random.PRNGKey(1))
+        start = time.time()
+        compiled = forward.lower(params, batch).compile()
+        compile_seconds = time.time() - start
+        seconds = _median_seconds(lambda: jax.block_until_ready(compiled(params, batch)), runs)
+        _emit(dict(framework="jax", config=name, batch=batch_size, latency_ms=round(seconds * 1e3, 3),
+                   actions_per_s=round(batch_size * model_config.action_chunk / seconds, 1),
+                   llm_seq_len=model_config.seq_len(prompt_len), compile_s=round(compile_seconds, 1),
+                   init_s=round(init_seconds, 1), attention_impl=attention_impl or "default",
+                   device=str(jax.devices()[0].device_kind), jax=jax.__version__), out)
+
+
+def bench_torch(name: str, batches: list[int], runs: int, prompt_len: int, out):
+    """PyTorch eager reference with the same shapes: towers on B*2 images, text tower (if the config
+    has an ID-Pruner), projector, LLM over the policy's sequence length, the action heads."""
+    import timm
+    import torch
+    from torch import nn
+    from transformers import LlamaConfig, LlamaModel, SiglipTextConfig, SiglipTextModel
+
+    sys.path.insert(0, ROOT)
+    from svla_jax.config_loader import load_config
+    from svla_jax.models import SemanticVLAConfig
+
+    config = load_config(_config_path(name), [f"prompt_len={prompt_len}"])
+    c = SemanticVLAConfig.from_dict(config.model)
+    torch.set_default_dtype(torch.bfloat16)
+    device = torch.device("cuda")
+    with device:
+        dino = timm.create_model("vit_large_patch14_reg4_dinov2", pretrained=False, img_size=224, num_classes=0)
+        siglip = timm.create_model("vit_so400m_patch14_siglip_224", pretrained=False, num_classes=0)
+        text = None
+        if "id" in (c.dino_pruner, c.siglip_pruner):
+            text = SiglipTextModel(SiglipTextConfig(vocab_size=32000, hidden_size=1152, intermediate_size=4304,
+                                                    num_hidden_layers=27, num_attention_heads=16,
+                                                    max_position_embeddings=64))
+        llm = LlamaModel(LlamaConfig(vocab_size=32064, hidden_size=4096, intermediate_size=11008,
+                                     num_hidden_layers=32, num_attention_heads=32, num_key_value_heads=32,
+                                     attn_implementation="sdpa"))
+        wide = c.dino.width + c.siglip.width
+        projector = nn.Sequential(nn.Linear(wide, 4 * wide), nn.GELU(), nn.Linear(4 * wide, 4096), nn.GELU(),
+                                  nn.Linear(4096, 4096))
+
+        def mlp_resnet(out_dim):
+            return nn.Sequential(nn.LayerNorm(c.tokens_per_step * 4096), nn.Linear(c.tokens_per_step * 4096, 4096),
+                                 nn.ReLU(), nn.LayerNorm(4096), nn.Linear(4096, 4096), nn.ReLU(),
+                                 nn.LayerNorm(4096), nn.Linear(4096, 4096), nn.ReLU(), nn.LayerNorm(4096),
+                                 nn.Linear(4096, out_dim))
+        heads = [mlp_resnet(d) for d in ((3, 3, 1) if c.action_head == "sa_coupler" else (7,))]
+    for module in [dino, siglip, text, llm, projector, *heads]:
+        if module is not None:
+            module.eval()
+    seq_len = c.seq_len(prompt_len)
+    kept = c.num_kept_tokens
+
+    def forward(images, text_ids, embeds):
+        flat = images.flatten(0, 1)
+        d = dino.forward_features(flat)
+        s = siglip.forward_features(flat)
+        if text is not None:
+            text(input_ids=text_ids)
+        fused = projector(torch.cat([d[:, -kept:], s[:, -kept:]], dim=-1))
+        hidden = llm(inputs_embeds=embeds).last_hidden_state
+        steps = hidden[:, -c.num_action_tokens - 1:-1].reshape(hidden.shape[0], c.action_chunk, -1)
+        return fused, [h(steps) for h in heads]
+
+    import transformers
+    for batch_size in batches:
+        images = torch.rand(batch_size, c.num_images, 3, 224, 224, device=device)
+        text_ids = torch.randint(0, 32000, (batch_size, 64), device=device)
+        embeds = torch.randn(batch_size, seq_len, 4096, device=device)
+
+        def step():
+            with torch.inference_mode():
+                forward(images, text_ids, embeds)
+            torch.cuda.synchronize()
+
+        seconds = _median_seconds(step, runs)
+        _emit(dict(framework="torch-eager", config=name, batch=batch_size, latency_ms=round(seconds * 1e3, 3),
+                   actions_per_s=round(batch_size * c.action_chunk / seconds, 1), llm_seq_len=seq_len,
+                   device=torch.cuda.get_device_name(), torch=torch.__version__, timm=timm.__version__,
+                   transformers=transformers.__version__), out)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--configs", default="semanticvla,semanticvla_lite,openvla_oft")
+    parser.add_argument("--batches", default="1,8,64")
+    parser.add_argument("--runs", type=int, default=50)
+    parser.add_argument("--prompt-len", type=int, default=24)
+    parser.add_argument("--attention-impl", default=None, choices=[None, "xla", "cudnn"])
+    parser.add_argument("--torch", action="store_true", help="also measure the PyTorch eager reference")
+    parser.add_argument("--part", choices=["jax", "torch"], default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--out", default=None)
+    args = parser.parse_args(argv)
+    batches = [int(b) for b in args.batches.split(",")]
+    names = args.configs.split(",")
+    if args.part == "jax":
+        for name in names:
+            bench_jax(name, batches, args.runs, args.prompt_len, args.attention_impl, args.out)
+        return
+    if args.part == "torch":
+        for name in names:
+            bench_torch(name, batches, args.runs, args.prompt_len, args.out)
+        return
+    # Each framework in its own process, so neither holds GPU memory while the other runs; config by
+    # config, so that a time limit still leaves both figures for the configs measured so far.
+    common = ["--batches", args.batches, "--runs", str(args.runs), "--prompt-len", str(args.prompt_len)]
+    common += ["--out", args.out] if args.out else []
+    jax_args = ["--attention-impl", args.attention_impl] if args.attention_impl else []
+    for name in names:
+        run = lambda part, extra: subprocess.run([sys.executable, "-m", "bench.latency", "--part", part,
+                                                  "--configs", name, *common, *extra], cwd=ROOT, check=True)
+        run("jax", jax_args)
+        if args.torch:
+            run("torch", [])
+
+if __name__ == "__main__":
+    main()
