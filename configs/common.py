@@ -60,10 +60,24 @@ def semanticvla() -> ml_collections.ConfigDict:
     # Sequence lengths of the text inputs (prompt for the LLM, instruction for the SigLIP text tower).
     config.prompt_len = 48
     config.text_len = 64
+    # Training (SPEC section 2; train/loop.py and svla_jax/optim.py document every field).
     config.train = ml_collections.ConfigDict(dict(
         learning_rate=5e-4, warmup_steps=2000, decay_steps=80_000, final_learning_rate=1e-5,
         global_batch_size=128, weight_decay=0.0, grad_clip=0.0, seed=0,
+        num_steps=80_000, accum_steps=1, log_every=10,
+        frozen_dtype=None,  # None: model.dtype (bf16 base weights for the full-size model)
     ))
+    config.init_from = None  # a directory made by `python -m svla_jax.port`
+    # Data-specific DataConfig fields (svla_jax/data/config.py); sizes and seed derive from model / train.
+    config.data = ml_collections.ConfigDict(dict(
+        data_dir="", datasets="libero_4_task_suites", weights=None, augment=True,
+        llm_tokenizer_dir=None, text_tokenizer_dir=None, llm_pad_id=None, text_pad_id=None,
+        stats_cache_dir=None, num_workers=0, prefetch=2,
+    ))
+    # svla_jax/sharding.py: mesh axes ('data', 'fsdp'); -1 takes the remaining devices.
+    config.mesh = ml_collections.ConfigDict(dict(data=-1, fsdp=1, min_fsdp_size=2**18, rules=[]))
+    config.checkpoint = ml_collections.ConfigDict(dict(
+        every_steps=1000, keep_last=3, keep_every=10_000, asynchronous=True))
     return config
 
 
@@ -108,6 +122,9 @@ def tiny(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     config.prompt_len = 40
     config.text_len = 24
     config.train.global_batch_size = 8
+    config.train.update(num_steps=200, warmup_steps=10, decay_steps=200, learning_rate=1e-3, log_every=1)
+    config.mesh.min_fsdp_size = 1024  # so that the tiny model has FSDP-sharded leaves too
+    config.checkpoint.update(every_steps=50, keep_every=None)
     return config
 
 

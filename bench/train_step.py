@@ -1,0 +1,275 @@
+"""Train-step speed: the JAX SemanticVLA step against a PyTorch + PEFT reference on the same shapes.
+
+    python -m bench.train_step --out DIR [--batch 16] [--steps 10] [--which jax,jax_llm,torch] [--tiny]
+
+Runs each measurement in its own subprocess (so JAX and PyTorch never share the GPU's memory) and
+writes DIR/<which>.json plus DIR/summary.json:
+
+  jax      full-size SemanticVLA (SPEC section 1; LoRA r=64 alpha=128 on every linear of the LLM and
+           both ViTs), random weights, bf16 compute with fp32 trainable masters, frozen base in bf16,
+           AdamW, the train step of train/step.py (jit, donated state), batch B, prompt 48 tokens
+  jax_llm  the same step on the Llama-2-7B alone (LoRA r=64 on all its linears), B sequences of the
+           policy's LLM length (a like-for-like comparison with `torch`)
+  torch    HF transformers LlamaModel with Llama-2-7B shapes, PEFT LoRA r=64 alpha=128 'all-linear',
+           adapters in fp32 (PEFT's default), bf16 autocast, torch.optim.AdamW; B sequences of the
+           policy's LLM length; loss on the action placeholders' hidden states as in the policy
+
+Figures per measurement: step_ms (median of --steps timed steps after warm-up), samples_per_s,
+peak_memory_gib (device allocator peak), and for JAX: xla_tflops_per_step (XLA's cost analysis of
+the compiled step), mfu (= those FLOPs / step time / the chip's dense bf16 peak), compile_s.
+No tensorflow or ml_collections imports: the model config is built here (same values as
+configs/common.py's semanticvla()).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import statistics
+import subprocess
+import sys
+import time
+
+LORA_TARGETS = r"^(llm/layers_\d+|dino/blocks_\d+|siglip/blocks_\d+)/"  # = configs/common.py LORA_TARGETS
+PROMPT_LEN, TEXT_LEN = 48, 64  # = configs/common.py semanticvla()
+TINY_PROMPT_LEN, TINY_TEXT_LEN = 40, 24  # = configs/common.py tiny()
+PEAK_BF16_FLOPS = {"H100": 989.4e12, "H200": 989.4e12, "A100": 312e12}  # dense, SXM
+
+
+def model_config(tiny: bool, remat: bool = False):
+    from svla_jax.models.llama import llama2_7b
+    from svla_jax.models.lora import LoRAConfig
+    from svla_jax.models.policy import SemanticVLAConfig
+    from svla_jax.models.siglip_text import siglip_so400m_text
+    from svla_jax.models.vit import dinov2_large_reg4, siglip_so400m
+    import dataclasses
+
+    dino, siglip, text, llm = dinov2_large_reg4(), siglip_so400m(), siglip_so400m_text(), llama2_7b()
+    lora = LoRAConfig(rank=64, alpha=128.0, targets=LORA_TARGETS)
+    pairs = ((2, 3), (11, 13), (20, 23))
+    dtype = "bfloat16"
+    if tiny:  # configs/common.py tiny()
+        dino = dataclasses.replace(dino, image_size=56, patch_size=7, width=32, depth=2, num_heads=2, mlp_dim=64)
+        siglip = dataclasses.replace(siglip, image_size=56, patch_size=7, width=48, depth=2, num_heads=2, mlp_dim=96)
+        text = dataclasses.replace(text, vocab_size=1024, max_len=24, width=48, depth=2, num_heads=2, mlp_dim=96,
+                                   projection_dim=48)
+        llm = dataclasses.replace(llm, vocab_size=1024, width=64, depth=2, num_heads=4, num_kv_heads=2, mlp_dim=128)
+        lora, pairs = LoRAConfig(rank=4, alpha=8.0, targets=LORA_TARGETS), ((0, 0),)
+    return SemanticVLAConfig(dino=dino, siglip=siglip, text=text, llm=llm, dense_fuser_pairs=pairs, dtype=dtype,
+                             lora=lora, remat=remat)
+
+
+def train_config():
+    return dict(learning_rate=5e-4, warmup_steps=2000, decay_steps=80_000, final_learning_rate=1e-5,
+                weight_decay=0.0, grad_clip=0.0)
+
+
+def peak_flops(device_kind: str) -> float | None:
+    return next((v for k, v in PEAK_BF16_FLOPS.items() if k in device_kind), None)
+
+
+def _time_steps(run_step, steps: int, sync) -> list[float]:
+    times = []
+    for _ in range(steps):
+        start = time.perf_counter()
+        run_step()
+        sync()
+        times.append(time.perf_counter() - start)
+    return times
+
+
+def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from svla_jax import optim, sharding
+    from svla_jax.models.llama import Llama
+    from svla_jax.models.masks import attention_mask, positions_from_valid
+    from svla_jax.models.policy import SemanticVLA, example_batch, init_params
+    from svla_jax.trainable import trainable_mask
+    from train.state import create_state
+    from train.step import jit_train_step, make_train_step
+
+    cfg = model_config(tiny, remat)
+    opt, schedule = optim.make_optimizer(train_config()), optim.learning_rate_schedule(train_config())
+    key = jax.random.PRNGKey(0)
+    mesh = sharding.make_mesh({"data": 1, "fsdp": 1})
+    prompt_len, text_len = (TINY_PROMPT_LEN, TINY_TEXT_LEN) if tiny else (PROMPT_LEN, TEXT_LEN)
+    seq_len = cfg.seq_len(prompt_len)
+    if which == "jax":
+        model = SemanticVLA(cfg)
+        batch = example_batch(cfg, batch_size, prompt_len, text_len, key=jax.random.PRNGKey(1))
+        init = lambda k: init_params(model, k)
+        step_fn = make_train_step(model, opt, schedule)
+        mask_of = lambda params: trainable_mask(params, cfg)
+    else:  # the LLM alone, LoRA on all its linears, loss on the action placeholders' hidden states
+        llm = Llama(cfg.llm, cfg.lora.__class__(cfg.lora.rank, cfg.lora.alpha, r".*layers_\d+/"),
+                    cfg.compute_dtype, cfg.attention_impl, remat)
+        valid = jnp.ones((batch_size, seq_len), bool)
+        start = cfg.action_start(prompt_len)
+        attn_mask = attention_mask(valid, cfg.attention, block_start=start)
+        positions = positions_from_valid(valid)
+        batch = dict(embeds=jax.random.normal(jax.random.PRNGKey(1), (batch_size, seq_len, cfg.llm.width), jnp.bfloat16))
+        init = lambda k: llm.init(k, batch["embeds"][:1], attn_mask[:1], positions[:1])["params"]
+        mask_of = lambda params: jax.tree_util.tree_map_with_path(
+            lambda path, _: path[-1].key.startswith("lora_"), params)
+
+        class _LLMLoss:  # the interface make_train_step needs: .apply({'params': p}, batch, train, rngs)
+            def apply(self, variables, b, train=True, rngs=None):
+                hidden = llm.apply(variables, b["embeds"], attn_mask, positions)
+                return hidden[:, start:start + cfg.num_action_tokens].astype(jnp.float32)
+
+        dummy = _LLMLoss()
+        batch["actions"] = jnp.zeros((batch_size, cfg.num_action_tokens, cfg.llm.width), jnp.float32)
+        step_fn = make_train_step(dummy, opt, schedule)  # loss: L1 of apply(...) against batch['actions']
+
+    abstract_params = jax.eval_shape(init, key)
+    mask = mask_of(abstract_params)
+    make_state = lambda k: create_state(init(k), mask, opt, frozen_dtype=jnp.bfloat16)
+    abstract_state = jax.eval_shape(make_state, key)
+    shardings = sharding.tree_shardings(abstract_state, mesh)
+    t0 = time.perf_counter()
+    state = jax.jit(make_state, out_shardings=shardings)(key)
+    jax.block_until_ready(state)
+    init_s = time.perf_counter() - t0
+    step = jit_train_step(step_fn, mesh, shardings)
+    t0 = time.perf_counter()
+    compiled = step.lower(abstract_state, batch, key).compile()
+    compile_s = time.perf_counter() - t0
+    cost = compiled.cost_analysis()
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    flops = float(cost.get("flops", 0.0)) if cost else 0.0
+    holder = {"state": state}
+
+    def run():
+        holder["state"], holder["metrics"] = compiled(holder["state"], batch, key)
+
+    for _ in range(3):
+        run()
+    jax.block_until_ready(holder["metrics"])
+    times = _time_steps(run, steps, lambda: jax.block_until_ready(holder["metrics"]))
+    step_s = statistics.median(times)
+    device = jax.devices()[0]
+    stats = device.memory_stats() or {}
+    peak = peak_flops(device.device_kind)
+    n_trainable = sum(x.size for x in jax.tree.leaves(abstract_state.trainable))
+    n_total = n_trainable + sum(x.size for x in jax.tree.leaves(abstract_state.frozen))
+    return dict(
+        which=which, device=device.device_kind, jax=jax.__version__, batch=batch_size, llm_seq_len=seq_len,
+        remat=remat, params_total=int(n_total), params_trainable=int(n_trainable),
+        step_ms=round(1e3 * step_s, 2), step_ms_all=[round(1e3 * t, 2) for t in times],
+        samples_per_s=round(batch_size / step_s, 2), compile_s=round(compile_s, 1), init_s=round(init_s, 1),
+        xla_tflops_per_step=round(flops / 1e12, 3),
+        mfu=round(flops / step_s / peak, 4) if peak and flops else None,
+        peak_memory_gib=round(stats.get("peak_bytes_in_use", 0) / 2**30, 2),
+        loss=float(holder["metrics"]["loss"]),
+    )
+
+
+def bench_torch(batch_size: int, steps: int, tiny: bool) -> dict:
+    import torch
+    from peft import LoraConfig, get_peft_model
+    from transformers import LlamaConfig, LlamaModel
+
+    cfg = model_config(tiny)
+    llm = cfg.llm
+    prompt_len = TINY_PROMPT_LEN if tiny else PROMPT_LEN
+    seq_len = cfg.seq_len(prompt_len)
+    start = cfg.action_start(prompt_len)
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    hf = LlamaConfig(vocab_size=llm.vocab_size, hidden_size=llm.width, intermediate_size=llm.mlp_dim,
+                     num_hidden_layers=llm.depth, num_attention_heads=llm.num_heads,
+                     num_key_value_heads=llm.num_kv_heads, rms_norm_eps=llm.norm_eps, rope_theta=llm.rope_theta,
+                     max_position_embeddings=2048)
+    hf._attn_implementation = "sdpa"
+    torch.manual_seed(0)
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.bfloat16)
+    with torch.device(device):
+        model = LlamaModel(hf)
+    torch.set_default_dtype(previous)
+    model = get_peft_model(model, LoraConfig(r=64, lora_alpha=128, lora_dropout=0.0, target_modules="all-linear"))
+    model.train()
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(trainable, lr=5e-4, weight_decay=0.0)
+    ids = torch.randint(3, llm.vocab_size, (batch_size, seq_len), device=device)
+    target = torch.zeros(batch_size, cfg.num_action_tokens, llm.width, device=device)
+    holder = {}
+
+    def run():
+        with torch.autocast(device, dtype=torch.bfloat16):
+            hidden = model(input_ids=ids).last_hidden_state
+        loss = (hidden[:, start:start + cfg.num_action_tokens].float() - target).abs().mean()
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        holder["loss"] = loss
+
+    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
+    for _ in range(3):
+        run()
+    sync()
+    if device == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    times = _time_steps(run, steps, sync)
+    step_s = statistics.median(times)
+    return dict(
+        which="torch", device=torch.cuda.get_device_name() if device == "cuda" else "cpu", torch=torch.__version__,
+        batch=batch_size, llm_seq_len=seq_len, params_trainable=int(sum(p.numel() for p in trainable)),
+        step_ms=round(1e3 * step_s, 2), step_ms_all=[round(1e3 * t, 2) for t in times],
+        samples_per_s=round(batch_size / step_s, 2),
+        peak_memory_gib=round(torch.cuda.max_memory_allocated() / 2**30, 2) if device == "cuda" else None,
+        loss=float(holder["loss"]),
+    )
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--out", required=True, help="directory for the JSON results")
+    parser.add_argument("--batch", type=int, default=16)
+    parser.add_argument("--steps", type=int, default=10)
+    parser.add_argument("--which", default="jax,jax_llm,torch", help="comma-separated: jax, jax_llm, torch")
+    parser.add_argument("--tiny", action="store_true", help="tiny shapes (CPU check of the script)")
+    parser.add_argument("--remat", action="store_true", help="rematerialise each LLM layer")
+    parser.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one measurement in this process
+    parser.add_argument("--timeout", type=int, default=400, help="seconds per measurement")
+    args = parser.parse_args(argv)
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.one:
+        if args.one == "torch":
+            result = bench_torch(args.batch, args.steps, args.tiny)
+        else:
+            result = bench_jax(args.one, args.batch, args.steps, args.tiny, args.remat)
+        (out / f"{args.one}.json").write_text(json.dumps(result, indent=1))
+        print(json.dumps(result), flush=True)
+        return 0
+    summary = {}
+    for which in args.which.split(","):
+        command = [sys.executable, "-m", "bench.train_step", "--one", which, "--out", str(out), "--batch",
+                   str(args.batch), "--steps", str(args.steps)] + (["--tiny"] if args.tiny else []) \
+            + (["--remat"] if args.remat else [])
+        started = time.time()
+        try:
+            proc = subprocess.run(command, capture_output=True, text=True, timeout=args.timeout, env=dict(os.environ))
+            ok = proc.returncode == 0
+            tail = (proc.stdout + proc.stderr)[-3000:]
+        except subprocess.TimeoutExpired:
+            ok, tail = False, f"timed out after {args.timeout} s"
+        file = out / f"{which}.json"
+        summary[which] = json.loads(file.read_text()) if ok and file.exists() else dict(error=tail)
+        summary[which]["wall_s"] = round(time.time() - started, 1)
+        print(which, json.dumps(summary[which])[:2000], flush=True)
+    if "jax" in summary and "torch" in summary and "samples_per_s" in summary["jax"] and "samples_per_s" in summary["torch"]:
+        summary["speedup_jax_vs_torch"] = round(summary["jax"]["samples_per_s"] / summary["torch"]["samples_per_s"], 3)
+    if "jax_llm" in summary and "torch" in summary and "samples_per_s" in summary["jax_llm"] \
+            and "samples_per_s" in summary["torch"]:
+        summary["speedup_jax_llm_vs_torch"] = round(
+            summary["jax_llm"]["samples_per_s"] / summary["torch"]["samples_per_s"], 3)
+    (out / "summary.json").write_text(json.dumps(summary, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,237 @@
+"""The training loop: build (model, mesh, shardings, state), resume or start, step, log, checkpoint.
+
+    result = train(config, workdir)      # config: an ml_collections ConfigDict (configs/*.py)
+
+config fields used (besides config.model, config.prompt_len, config.text_len):
+  train.num_steps, accum_steps, seed, frozen_dtype (None: model.dtype), log_every and the optimizer
+        fields of svla_jax/optim.py; train.global_batch_size is the global batch B
+  data  the data-specific DataConfig fields (data_dir, datasets, weights, augment, tokenizer dirs,
+        stats_cache_dir, num_workers, prefetch); image_size, chunk_size, prompt_len, text_len,
+        batch_size and seed come from the model / train config
+  mesh  svla_jax/sharding.py;  checkpoint: every_steps, keep_last, keep_every, asynchronous
+  init_from  None or a directory made by `python -m svla_jax.port` (its leaves replace the fresh ones)
+
+Resuming: when <workdir>/checkpoints has a readable step, the state, the frozen params and the data
+side (statistics, tokenizers) come from it and the data iterator restarts at that step, so the run
+continues the same loss curve (the batch of step s is a function of (seed, s, process)).
+A non-finite loss stops the run (NonFiniteLossError naming the step); nothing is saved after it, so
+the last good checkpoint stays the latest.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import pathlib
+import time
+from typing import Any, Callable, Iterable, Iterator
+
+import flax.traverse_util as traverse_util
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from svla_jax import optim, sharding
+from svla_jax.checkpoint import Checkpoints
+from svla_jax.models.policy import SemanticVLA, SemanticVLAConfig, example_batch, init_params
+from svla_jax.trainable import trainable_mask
+from train.metrics_log import MetricsLogger
+from train.state import TrainState, create_state, merge_params, resolve_dtype, split_params
+from train.step import jit_train_step, make_train_step
+
+DERIVED_DATA_FIELDS = ("image_size", "chunk_size", "prompt_len", "text_len", "batch_size", "seed")
+
+
+class NonFiniteLossError(RuntimeError):
+    pass
+
+
+@dataclasses.dataclass
+class Setup:
+    """Everything the step needs, built from the config (identical on every process)."""
+
+    model: SemanticVLA
+    model_config: SemanticVLAConfig
+    mesh: jax.sharding.Mesh
+    optimizer: Any
+    schedule: Any
+    abstract_state: TrainState
+    shardings: TrainState  # NamedShardings shaped like the state
+    init: Callable[[jax.Array], TrainState]  # jitted: key -> fresh state, sharded
+    step: Callable  # jitted train_step(state, batch, rng) -> (state, metrics), state donated
+
+
+def _cfg(node, name, default=None):
+    value = node.get(name, default) if node is not None and hasattr(node, "get") else default
+    return default if value is None else value
+
+
+def build(config, mesh: jax.sharding.Mesh | None = None) -> Setup:
+    model_config = SemanticVLAConfig.from_dict(config.model)
+    model = SemanticVLA(model_config)
+    mesh = sharding.make_mesh(config.get("mesh")) if mesh is None else mesh
+    optimizer, schedule = optim.make_optimizer(config.train), optim.learning_rate_schedule(config.train)
+    frozen_dtype = resolve_dtype(_cfg(config.train, "frozen_dtype"), model_config.dtype)
+    init_batch = example_batch(model_config, 1, 4)
+    abstract_params = jax.eval_shape(lambda k: init_params(model, k, init_batch), jax.random.PRNGKey(0))
+    mask = trainable_mask(abstract_params, model_config)
+
+    def fresh(key):
+        return create_state(init_params(model, key, init_batch), mask, optimizer, frozen_dtype)
+
+    abstract_state = jax.eval_shape(fresh, jax.random.PRNGKey(0))
+    shardings = sharding.tree_shardings(abstract_state, mesh, config.get("mesh"))
+    step_fn = make_train_step(model, optimizer, schedule, int(_cfg(config.train, "accum_steps", 1)))
+    return Setup(model, model_config, mesh, optimizer, schedule, abstract_state, shardings,
+                 jax.jit(fresh, out_shardings=shardings), jit_train_step(step_fn, mesh, shardings))
+
+
+def data_config(config):
+    """DataConfig from config.data plus the sizes the model and train config fix."""
+    from svla_jax.data.config import DataConfig
+
+    values = config.data.to_dict() if hasattr(config.data, "to_dict") else dict(config.data)
+    derived = dict(image_size=int(config.model.dino.image_size), chunk_size=int(config.model.action_chunk),
+                   prompt_len=int(config.prompt_len), text_len=int(config.text_len),
+                   batch_size=int(config.train.global_batch_size), seed=int(config.train.seed))
+    for name, value in derived.items():
+        if values.get(name) is not None and values[name] != value:
+            raise ValueError(f"config.data.{name} = {values[name]} disagrees with the model / train config's {value}; "
+                             f"remove data.{name} (it is derived) or change the model / train value")
+        values[name] = value
+    return DataConfig.from_mapping(values)
+
+
+def load_init_from(directory: str, setup: Setup, state: TrainState) -> TrainState:
+    """Overlays a `svla_jax.port` checkpoint onto a fresh state (trainable leaves cast to fp32)."""
+    from svla_jax.port import load_ported, merge_into
+
+    ported, meta = load_ported(directory)
+    abstract = merge_params(setup.abstract_state.trainable, setup.abstract_state.frozen)
+    merged = traverse_util.flatten_dict(merge_into(abstract, ported, lora_scale=(
+        setup.model_config.lora.scale if setup.model_config.lora.enabled else None), meta=meta))
+    halves = {"trainable": traverse_util.flatten_dict(state.trainable), "frozen": traverse_util.flatten_dict(state.frozen)}
+    target_shardings = {"trainable": traverse_util.flatten_dict(setup.shardings.trainable),
+                        "frozen": traverse_util.flatten_dict(setup.shardings.frozen)}
+    replaced = 0
+    for path, value in merged.items():
+        if not isinstance(value, np.ndarray):
+            continue  # not in the port: keeps its fresh value
+        half = "trainable" if path in halves["trainable"] else "frozen"
+        dtype = halves[half][path].dtype
+        halves[half][path] = jax.device_put(value.astype(dtype), target_shardings[half][path])
+        replaced += 1
+    if replaced == 0:
+        raise ValueError(f"{directory} ({meta.get('format')}) replaced no parameter of the model")
+    return state.replace(trainable=traverse_util.unflatten_dict(halves["trainable"]),
+                         frozen=traverse_util.unflatten_dict(halves["frozen"]))
+
+
+def _targets(setup: Setup):
+    """ShapeDtypeStructs with shardings for the checkpoint items."""
+    with_sharding = lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s)
+    state = jax.tree.map(with_sharding, setup.abstract_state, setup.shardings)
+    train_state = {"step": state.step, "trainable": state.trainable, "opt_state": state.opt_state}
+    return train_state, merge_params(state.trainable, state.frozen)
+
+
+def _write_assets(directory: pathlib.Path, config, pipeline) -> pathlib.Path:
+    if jax.process_index() == 0:
+        directory.mkdir(parents=True, exist_ok=True)
+        if pipeline is not None:
+            pipeline.save(directory)
+        (directory / "config.json").write_text(config.to_json_best_effort(indent=1, sort_keys=True)
+                                               if hasattr(config, "to_json_best_effort") else json.dumps(config))
+    return directory
+
+
+@dataclasses.dataclass
+class TrainResult:
+    state: TrainState
+    start_step: int  # where this run began (0, or the restored checkpoint's step)
+    losses: list[float]  # of this run's steps
+    workdir: pathlib.Path
+
+
+def train(config, workdir: str | pathlib.Path, *, batches: Callable[[int], Iterator[dict]] | None = None,
+          callbacks: Iterable[Callable[[int, dict], None]] = (), report: Callable[[str], None] = print,
+          progress: bool = True) -> TrainResult:
+    """Trains to config.train.num_steps in `workdir` (resuming from its latest checkpoint).
+
+    batches: start_step -> iterator of host-local numpy batches (default: the data pipeline of
+    config.data); callbacks: called as cb(step, metrics) after every step (step = batches done).
+    """
+    workdir = pathlib.Path(workdir).absolute()
+    workdir.mkdir(parents=True, exist_ok=True)
+    setup = build(config)
+    num_steps = int(config.train.num_steps)
+    ckpt_cfg = config.get("checkpoint") or {}
+    checkpoints = Checkpoints(workdir / "checkpoints", keep_last=int(_cfg(ckpt_cfg, "keep_last", 3)),
+                              keep_every=_cfg(ckpt_cfg, "keep_every"),
+                              asynchronous=bool(_cfg(ckpt_cfg, "asynchronous", True)), report=report)
+    every = int(_cfg(ckpt_cfg, "every_steps", 1000))
+    restored = checkpoints.restore_latest(*_targets(setup))
+    pipeline = None
+    if restored is not None:
+        frozen = split_params(restored.params, trainable_mask(restored.params, setup.model_config))[1]
+        ts = restored.train_state
+        state = TrainState(step=ts["step"], trainable=ts["trainable"], frozen=frozen, opt_state=ts["opt_state"])
+        state = jax.device_put(state, setup.shardings)
+        start = restored.step
+        report(f"resuming from checkpoint step {start} in {checkpoints.directory}")
+        if batches is None:
+            from svla_jax.data.pipeline import DataPipeline
+
+            pipeline = DataPipeline.from_saved(data_config(config), restored.assets)
+        assets_dir = workdir / "assets"
+        if not (assets_dir / "config.json").exists():
+            import shutil
+
+            if jax.process_index() == 0:
+                shutil.copytree(restored.assets, assets_dir, dirs_exist_ok=True)
+    else:
+        state = setup.init(jax.random.PRNGKey(int(config.train.seed)))
+        init_from = config.get("init_from")
+        if init_from:
+            state = load_init_from(str(init_from), setup, state)
+            report(f"initialised from {init_from}")
+        start = 0
+        if batches is None:
+            from svla_jax.data.pipeline import DataPipeline
+
+            pipeline = DataPipeline(data_config(config))
+    assets_dir = _write_assets(workdir / "assets", config, pipeline)
+    iterator = pipeline.iterator(start_step=start) if batches is None else batches(start)
+    rng = jax.random.PRNGKey(int(config.train.seed) + 1)
+    logger = MetricsLogger(workdir, start, num_steps, int(config.train.global_batch_size),
+                           int(_cfg(config.train, "log_every", 1)), progress=progress)
+    from svla_jax.data.placement import place_on_mesh
+
+    losses = []
+    try:
+        for step in range(start, num_steps):
+            batch = place_on_mesh(next(iterator), setup.mesh)
+            state, metrics = setup.step(state, batch, rng)
+            metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
+            if not math.isfinite(metrics["loss"]):
+                checkpoints.wait()
+                raise NonFiniteLossError(
+                    f"the loss is {metrics['loss']} at step {step}: training stopped. The last good checkpoint is "
+                    f"step {checkpoints.latest_step()} in {checkpoints.directory} (kept); lower "
+                    f"train.learning_rate or check the data of step {step}, then rerun to resume from it")
+            losses.append(metrics["loss"])
+            logger.log(step, metrics)
+            done = step + 1
+            if done % every == 0 or done == num_steps:
+                checkpoints.save(done, {"step": state.step, "trainable": state.trainable, "opt_state": state.opt_state},
+                                 merge_params(state.trainable, state.frozen), assets_dir)
+            for callback in callbacks:
+                callback(done, metrics)
+    finally:
+        checkpoints.close()
+        curve = logger.close()
+        if pipeline is not None:
+            pipeline.close()
+    if curve is not None:
+        report(f"training curve: {curve}")
+    return TrainResult(state, start, losses, workdir)

@@ -1,0 +1,109 @@
+"""Training logs: a progress bar, <workdir>/metrics.jsonl, TensorBoard events, and training_curve.png.
+
+metrics.jsonl: one JSON object per logged step: {"step": s, "loss", "learning_rate", "grad_norm",
+"samples_per_s", "time"} where `step` is the index of the batch the loss was computed on (0-based,
+before update s). Resuming from step r drops the lines with step >= r first, so the file keeps one
+continuous curve. TensorBoard scalars go to <workdir>/tensorboard (purged from step r on resume).
+Only process 0 writes.
+"""
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+import time
+
+import jax
+
+METRICS_FILE = "metrics.jsonl"
+CURVE_FILE = "training_curve.png"
+
+
+class MetricsLogger:
+    def __init__(self, workdir: str | pathlib.Path, start_step: int, num_steps: int, batch_size: int,
+                 log_every: int = 1, progress: bool = True):
+        self.workdir = pathlib.Path(workdir)
+        self.path = self.workdir / METRICS_FILE
+        self.start_step, self.num_steps, self.batch_size = start_step, num_steps, batch_size
+        self.log_every = max(1, int(log_every))
+        self.active = jax.process_index() == 0
+        self._last_time, self._last_step = time.time(), start_step
+        self._bar = self._writer = None
+        if not self.active:
+            return
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        if self.path.exists():
+            kept = [line for line in self.path.read_text().splitlines()
+                    if line.strip() and json.loads(line)["step"] < start_step]
+            self.path.write_text("".join(line + "\n" for line in kept))
+        self._file = self.path.open("a")
+        from tensorboardX import SummaryWriter
+
+        self._writer = SummaryWriter(str(self.workdir / "tensorboard"), purge_step=start_step or None)
+        if progress:
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=num_steps, initial=start_step, unit="step", dynamic_ncols=True)
+
+    def log(self, step: int, metrics: dict) -> None:
+        """`metrics` of the update on batch `step` (host floats)."""
+        if not self.active:
+            return
+        now = time.time()
+        done = step + 1 - self._last_step
+        if (step + 1) % self.log_every and step + 1 != self.num_steps:
+            if self._bar is not None:
+                self._bar.update(1)
+            return
+        rate = done * self.batch_size / max(now - self._last_time, 1e-9)
+        self._last_time, self._last_step = now, step + 1
+        record = {"step": step, **{k: float(v) for k, v in metrics.items()}, "samples_per_s": round(rate, 3),
+                  "time": round(now, 3)}
+        self._file.write(json.dumps(record) + "\n")
+        self._file.flush()
+        for key, value in record.items():
+            if key not in ("step", "time"):
+                self._writer.add_scalar(f"train/{key}", value, step)
+        if self._bar is not None:
+            self._bar.set_postfix(loss=f"{record['loss']:.4f}", lr=f"{record['learning_rate']:.2e}",
+                                  samples_s=f"{rate:.1f}", refresh=False)
+            self._bar.update(1)
+
+    def close(self) -> pathlib.Path | None:
+        """Flushes everything and draws training_curve.png from metrics.jsonl; returns its path."""
+        if not self.active:
+            return None
+        if self._bar is not None:
+            self._bar.close()
+        self._writer.close()
+        self._file.close()
+        return plot_curve(self.path, self.workdir / CURVE_FILE)
+
+
+def read_metrics(path: str | pathlib.Path) -> list[dict]:
+    return [json.loads(line) for line in pathlib.Path(path).read_text().splitlines() if line.strip()]
+
+
+def plot_curve(metrics_path: str | pathlib.Path, out: str | pathlib.Path) -> pathlib.Path | None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    records = [r for r in read_metrics(metrics_path) if math.isfinite(r["loss"])]
+    if not records:
+        return None
+    steps = [r["step"] for r in records]
+    fig, (ax_loss, ax_lr) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    ax_loss.plot(steps, [r["loss"] for r in records])
+    ax_loss.set_ylabel("L1 loss")
+    ax_loss.set_yscale("log")
+    ax_loss.grid(alpha=0.3)
+    ax_lr.plot(steps, [r["learning_rate"] for r in records], color="tab:orange")
+    ax_lr.set_ylabel("learning rate")
+    ax_lr.set_xlabel("step")
+    ax_lr.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(out, dpi=100)
+    plt.close(fig)
+    return pathlib.Path(out)
