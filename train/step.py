@@ -17,6 +17,7 @@ from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 
 from svla_jax.models.policy import SemanticVLA, loss_fn
@@ -73,7 +74,7 @@ def make_train_step(model: SemanticVLA, optimizer: optax.GradientTransformation,
         updates, opt_state = optimizer.update(grads, state.opt_state, state.trainable)
         trainable = optax.apply_updates(state.trainable, updates)
         metrics = dict(loss=loss, learning_rate=jnp.asarray(schedule(state.step), jnp.float32),
-                       grad_norm=optax.global_norm(grads))
+                       grad_norm=optax.tree.norm(grads))
         return state.replace(step=state.step + 1, trainable=trainable, opt_state=opt_state), metrics
 
     return train_step
@@ -104,4 +105,6 @@ def shard_for_pmap(batch: dict, num_devices: int) -> dict:
 
 def replicate(tree: Any, devices) -> Any:
     """Each leaf [...] -> [len(devices), ...] with one copy per device (pmap's layout of replicated state)."""
-    return jax.tree.map(lambda x: jax.device_put_sharded([x] * len(devices), devices), tree)
+    return jax.device_put(jax.tree.map(lambda x: np.stack([np.asarray(x)] * len(devices)), tree),
+                          jax.sharding.NamedSharding(jax.sharding.Mesh(np.asarray(devices), ("pmap",)),
+                                                     jax.sharding.PartitionSpec("pmap")))
