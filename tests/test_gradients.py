@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from svla_jax.models import loss_fn
 from svla_jax.models.action_heads import l1_loss
 from svla_jax.trainable import trainable_mask
 
@@ -49,3 +50,13 @@ def test_grad_runs_and_respects_freezing(name):
     trainable = [p for p, m in mask.items() if m]
     assert trainable and not any(p[0] == "siglip_text" for p in trainable)
     assert all(p[-1].startswith("lora_") for p in trainable if p[0] in ("llm", "dino", "siglip"))
+
+
+def test_remat_gives_the_same_gradients():
+    _, _, model, params, batch = tiny("semanticvla")
+    _, _, remat_model, _, _ = tiny("semanticvla", **{"model.remat": "true"})
+    assert remat_model.config.remat and not model.config.remat
+    params = _with_nonzero_lora_b(params)
+    grads = [jax.jit(jax.grad(lambda p, b: loss_fn(m, p, b, train=False)))(params, batch) for m in (model, remat_model)]
+    for a, b in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
