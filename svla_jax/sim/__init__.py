@@ -21,9 +21,9 @@ def make_env(suite: str, task_id: int | str, image_size: int = 256, cache_dir=No
              cameras=("agentview", "robot0_eye_in_hand"), **env_kwargs) -> Env:
     """The MJX env of LIBERO task `task_id` (index or name) of `suite`.
 
-    image_size / cameras configure `env.renderer()`; num_worlds is the batch size that reset/step
-    will be vmapped over (MJX-warp sizes its contact buffer for all worlds at once).
+    image_size / cameras configure `env.render(state)` (uint8 [num_worlds, cameras, H, W, 3], LIBERO's
+    180-degree flip applied); num_worlds is the batch size that reset/step will be vmapped over
+    (MJX-warp sizes its contact buffer, and the renderer its buffers, for all worlds at once).
     """
-    env = Env(load_scene(suite, task_id, cache_dir), num_worlds=num_worlds, **env_kwargs)
-    env.image_size, env.cameras = int(image_size), tuple(cameras)
-    return env
+    return Env(load_scene(suite, task_id, cache_dir), num_worlds=num_worlds, image_size=image_size,
+               cameras=cameras, **env_kwargs)

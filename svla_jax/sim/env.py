@@ -46,8 +46,11 @@ class Env:
     """See module docstring. Build with `svla_jax.sim.make_env`."""
 
     def __init__(self, scene: Scene, num_worlds: int = 1, contacts_per_world: int = 256,
-                 constraints_per_world: int = 1024):
+                 constraints_per_world: int = 1024, image_size: int = 256,
+                 cameras: tuple = ("agentview", "robot0_eye_in_hand"), protocol_flip: bool = True):
         self.scene = scene
+        self.image_size, self.cameras, self.protocol_flip = int(image_size), tuple(cameras), bool(protocol_flip)
+        self._renderer = None  # CameraRenderer, created on first render (builds warp BVHs and textures)
         self.meta = scene.meta
         self.num_worlds = int(num_worlds)
         self.mj_model = scene.mj_model
@@ -145,6 +148,26 @@ class Env:
         return {"eef_pos": eef_pos, "eef_axis_angle": axis_angle, "gripper_qpos": gripper_qpos,
                 "proprio": jnp.concatenate([eef_pos, axis_angle, gripper_qpos]),
                 "joint_pos": d.qpos[r.arm_qpos], "joint_vel": d.qvel[r.arm_dof]}
+
+    def renderer(self):
+        """The env's `render.CameraRenderer` (num_worlds, image_size, cameras), created on first use."""
+        if self._renderer is None:
+            from svla_jax.sim.render import CameraRenderer
+
+            self._renderer = CameraRenderer(self.mj_model, self.mx, self.num_worlds, self.image_size,
+                                            self.cameras, self.protocol_flip)
+        return self._renderer
+
+    def render(self, state: State) -> jnp.ndarray:
+        """uint8 [num_worlds, len(cameras), image_size, image_size, 3]: the cameras' images (default
+        agentview, robot0_eye_in_hand) flipped 180 degrees as LIBERO's evaluation gives them to the
+        policy. Takes the whole batch (leading axis num_worlds), outside vmap; jittable, so it can sit
+        in a lax.scan body after `vmap(env.step)`. A single unbatched state works when num_worlds == 1.
+        """
+        if state.data.qpos.ndim == 1:
+            batched = jax.tree.map(lambda x: x[None], state.data)
+            return self.renderer().render(batched)[0]
+        return self.renderer().render(state.data)
 
     def success(self, state: State) -> jnp.ndarray:
         """(batch...) bool: the task's BDDL goal holds. Call on the whole batch, outside vmap."""

@@ -148,3 +148,33 @@ def load_scene(suite: str, task_id: int | str, cache_dir=None, build_if_missing:
         meta = json.loads(meta_path.read_text())
     mj_model = mujoco.MjModel.from_binary_path(str(path / "model.mjb"))
     return Scene(task=task, mj_model=mj_model, init_states=np.load(path / "init_states.npy"), meta=meta)
+
+
+def load_scene_dir(path) -> Scene:
+    """A scene from one cache entry directory (model.mjb, init_states.npy, meta.json), without LIBERO.
+
+    For machines that have only mujoco/mjx/warp (the GPU box): copy a task directory built elsewhere.
+    `model.mjb.xz` (xz-compressed, for transfers) is read when `model.mjb` is absent.
+    """
+    import lzma
+
+    import mujoco
+
+    path = pathlib.Path(path)
+    meta_path = path / "meta.json"
+    if not meta_path.is_file():
+        raise FileNotFoundError(f"{meta_path} missing: {path} is not a scene cache entry "
+                                "(build one with `python -m svla_jax.sim.build_cache`)")
+    meta = json.loads(meta_path.read_text())
+    if meta.get("cache_version") != CACHE_VERSION:
+        raise ValueError(f"{path}: cache_version {meta.get('cache_version')}, this code reads {CACHE_VERSION}; rebuild it")
+    if (path / "model.mjb").is_file():
+        mj_model = mujoco.MjModel.from_binary_path(str(path / "model.mjb"))
+    elif (path / "model.mjb.xz").is_file():
+        raw = lzma.decompress((path / "model.mjb.xz").read_bytes())
+        mj_model = mujoco.MjModel.from_binary_path("model.mjb", {"model.mjb": raw})
+    else:
+        raise FileNotFoundError(f"{path} has neither model.mjb nor model.mjb.xz")
+    task = TaskInfo(suite=meta["suite"], task_id=meta["task_id"], name=meta["task_name"],
+                    language=meta["language"], bddl_path="", init_states_path="")
+    return Scene(task=task, mj_model=mj_model, init_states=np.load(path / "init_states.npy"), meta=meta)

@@ -1,0 +1,86 @@
+"""Control steps per second of the MJX LIBERO env with camera rendering, at several world counts.
+
+    python -m bench.sim_speed --scene-dir ~/.cache/svla_jax/sim/spatial/00 --worlds 64,512,2048 \
+        --image-size 128 --steps 10 --out speed.json
+
+Each measurement: `jit(lax.scan)` over T control steps of `vmap(env.step)` followed by
+`env.render` (2 cameras), random actions in [-1, 1]; the first call compiles, the second is timed.
+env-steps/s = worlds * T / seconds. Results are appended to --out (JSON) as each one finishes.
+`--physics-only` adds the same rollout without rendering after the rendered ones.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import time
+
+
+def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool) -> dict:
+    import jax
+    import jax.numpy as jnp
+
+    from svla_jax.sim.env import ACTION_DIM, Env
+
+    t0 = time.perf_counter()
+    env = Env(scene, num_worlds=num_worlds, image_size=image_size)
+    if render:
+        env.renderer()
+    build_s = time.perf_counter() - t0
+    states = jax.jit(jax.vmap(env.reset))(jnp.arange(num_worlds) % env.num_init_states)
+    actions = jax.random.uniform(jax.random.PRNGKey(0), (steps, num_worlds, ACTION_DIM), minval=-1.0, maxval=1.0)
+
+    def body(state, action):
+        state = jax.vmap(env.step)(state, action)
+        checksum = env.render(state)[:, :, ::16, ::16].astype(jnp.float32).mean() if render else 0.0
+        return state, (state.data.qpos[:, 0].mean(), checksum)
+
+    rollout = jax.jit(lambda s, a: jax.lax.scan(body, s, a))
+    t0 = time.perf_counter()
+    jax.block_until_ready(rollout(states, actions))
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    final, (qpos_trace, checksums) = jax.block_until_ready(rollout(states, actions))
+    seconds = time.perf_counter() - t0
+    return {"worlds": num_worlds, "render": render, "cameras": list(env.cameras) if render else [],
+            "image_size": image_size if render else None, "steps": steps, "seconds": seconds,
+            "env_steps_per_s": num_worlds * steps / seconds, "ms_per_control_step": 1e3 * seconds / steps,
+            "first_call_s": compile_s, "build_s": build_s, "device": str(jax.devices()[0]),
+            "image_checksum_finite": bool(jnp.all(jnp.isfinite(checksums))),
+            "qpos_finite": bool(jnp.all(jnp.isfinite(final.data.qpos)))}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--scene-dir", help="a scene cache entry (model.mjb or model.mjb.xz, init_states.npy, meta.json)")
+    p.add_argument("--suite", default="spatial")
+    p.add_argument("--task", type=int, default=0)
+    p.add_argument("--worlds", default="64,512,2048")
+    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--physics-only", action="store_true")
+    p.add_argument("--out", default="sim_speed.json")
+    args = p.parse_args()
+
+    from svla_jax.sim.scene import load_scene, load_scene_dir
+
+    scene = load_scene_dir(os.path.expanduser(args.scene_dir)) if args.scene_dir else load_scene(args.suite, args.task)
+    results = []
+    plan = [(int(w), True) for w in args.worlds.split(",")]
+    if args.physics_only:
+        plan += [(int(w), False) for w in args.worlds.split(",")]
+    for worlds, render in plan:
+        t0 = time.perf_counter()
+        try:
+            r = measure(scene, worlds, args.image_size, args.steps, render)
+        except Exception as e:  # record and go on: a larger batch may not fit
+            r = {"worlds": worlds, "render": render, "error": f"{type(e).__name__}: {e}"[:2000]}
+        r["wall_s"] = time.perf_counter() - t0
+        results.append(r)
+        pathlib.Path(args.out).write_text(json.dumps({"task": scene.meta["task_name"], "results": results}, indent=1))
+        print(json.dumps(r), flush=True)
+
+
+if __name__ == "__main__":
+    main()

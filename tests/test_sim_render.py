@@ -1,0 +1,96 @@
+"""Camera images from MJX-warp's batch renderer (on warp's CPU device here) against LIBERO's robosuite images."""
+import os
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from svla_jax.sim import make_env
+
+SIZE = 32
+
+
+@pytest.fixture(scope="module")
+def env():
+    return make_env("spatial", 0, image_size=SIZE, num_worlds=2)
+
+
+@pytest.fixture(scope="module")
+def robosuite_obs(env):
+    """robosuite's camera observations (OpenGL row order, as LIBERO's env returns them) of init states 0, 1."""
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    # conftest hides CUDA (CUDA_VISIBLE_DEVICES=""), which robosuite's EGL context cannot parse
+    os.environ.setdefault("MUJOCO_EGL_DEVICE_ID", "0")
+    from svla_jax.sim.libero_reference import make_reference_env, set_reference_state
+
+    ref = make_reference_env(env.scene.task, render=True, image_size=SIZE)
+    images = []
+    try:
+        for i in range(2):
+            set_reference_state(ref, env.scene.init_states[i])
+            obs = ref.env._get_observations(force_update=True)
+            images.append(np.stack([obs["agentview_image"], obs["robot0_eye_in_hand_image"]]))
+    finally:
+        ref.close()
+    return np.stack(images)  # (2 worlds, 2 cameras, H, W, 3) uint8
+
+
+def _mean_abs(a, b):
+    return float(np.abs(a.astype(np.float64) - b.astype(np.float64)).mean())
+
+
+def test_images_match_robosuite_with_protocol_flip(env, robosuite_obs):
+    states = jax.jit(jax.vmap(env.reset))(jnp.arange(2))
+    images = np.asarray(jax.jit(env.render)(states))
+    assert images.shape == (2, 2, SIZE, SIZE, 3) and images.dtype == np.uint8
+    policy_view = robosuite_obs[:, :, ::-1, ::-1]  # LIBERO's eval: obs[::-1, ::-1] before the policy
+    for world in range(2):
+        for cam in range(2):
+            ours, want = images[world, cam], policy_view[world, cam]
+            err = _mean_abs(ours, want)
+            # Ray tracing vs OpenGL shading: same geometry, textures and camera, but lighting differs
+            # by ~18/255 per pixel (measured 16-22). 30/255 allows that; a wrong orientation of the same
+            # scene or a wrong camera scores 25-80 and also fails the relative check below.
+            assert err < 30, (world, cam, err)
+            wrong = [_mean_abs(ours, want[::-1]), _mean_abs(ours, want[:, ::-1]), _mean_abs(ours, want[::-1, ::-1]),
+                     _mean_abs(ours, policy_view[world, 1 - cam])]
+            assert err < 0.75 * min(wrong), (world, cam, err, wrong)
+
+
+def test_render_in_scan_follows_the_arm(env):
+    """Inside jit(lax.scan) over vmap(step) + render: both worlds open the gripper, world 0 also moves down."""
+    states = jax.jit(jax.vmap(env.reset))(jnp.zeros(2, jnp.int32))
+    move = jnp.zeros((4, 2, 7)).at[:, 0, 2].set(-1.0).at[:, :, 6].set(-1.0)
+
+    def body(state, action):
+        state = jax.vmap(env.step)(state, action)
+        return state, env.render(state)
+
+    first = np.asarray(jax.jit(env.render)(states))
+    final, frames = jax.jit(lambda s, a: jax.lax.scan(body, s, a))(states, move)
+    frames = np.asarray(frames)
+    assert frames.shape == (4, 2, 2, SIZE, SIZE, 3)
+    np.testing.assert_array_equal(first[0], first[1])  # same init state, same image
+    np.testing.assert_array_equal(np.asarray(env.render(final)), frames[-1])  # scan output = final state's images
+    drop = float(final.data.site_xpos[1, env.robot.eef_site, 2] - final.data.site_xpos[0, env.robot.eef_site, 2])
+    assert drop > 0.03  # world 0's hand is 4.4 cm lower after 4 steps
+    # the wrist camera goes down with the hand (measured 17/255 mean difference at 32 px); the agentview
+    # sees the small arm move (2.5/255); both differences grow as the hands separate
+    wrist = [_mean_abs(frames[t, 0, 1], frames[t, 1, 1]) for t in range(4)]
+    agent = [_mean_abs(frames[t, 0, 0], frames[t, 1, 0]) for t in range(4)]
+    assert wrist[-1] > 8 and wrist[-1] > 2 * wrist[0], wrist
+    assert agent[-1] > 0.5 and agent[-1] > agent[0], agent
+
+
+def test_render_rejects_a_wrong_batch(env):
+    states = jax.jit(jax.vmap(env.reset))(jnp.arange(3))
+    with pytest.raises(ValueError, match=r"batch shape \(3,\).*\(2,\) worlds.*num_worlds=3"):
+        env.render(states)
+
+
+def test_unknown_camera_is_an_error(env):
+    from svla_jax.sim.render import CameraRenderer
+
+    with pytest.raises(ValueError, match=r"'frontcam'.*scene's cameras are"):
+        CameraRenderer(env.mj_model, env.mx, 2, SIZE, cameras=("agentview", "frontcam"))
