@@ -116,9 +116,11 @@ class Checkpoints:
         """Blocks until every started save is on disk."""
         self.manager.wait_until_finished()
 
-    def restore_latest(self, train_state_target: Any, params_target: Any) -> Restored | None:
-        """The newest step that restores cleanly into the targets (ShapeDtypeStructs with shardings), or
-        None when there is none. Unreadable steps are reported and moved aside."""
+    def restore_latest(self, train_state_target: Any, params_target: Any,
+                       required_assets: tuple[str, ...] = ("config.json",)) -> Restored | None:
+        """The newest step that restores cleanly into the targets (ShapeDtypeStructs with shardings) and
+        whose assets hold `required_assets`, or None when there is none. Unreadable steps are reported and
+        moved aside."""
         for step in reversed(self.steps()):
             try:
                 restored = self.manager.restore(step, args=ocp.args.Composite(
@@ -127,7 +129,7 @@ class Checkpoints:
                 stored_step = int(jax.device_get(restored["train_state"]["step"]))
                 if stored_step != step:
                     raise ValueError(f"its train_state records step {stored_step}")
-                for name in ("dataset_statistics.json", "config.json"):
+                for name in required_assets:
                     if not (restored["assets"] / name).is_file():
                         raise FileNotFoundError(f"assets/{name} is missing")
             except Exception as error:  # noqa: BLE001  (any failure to read means this step is unusable)

@@ -170,7 +170,8 @@ def train(config, workdir: str | pathlib.Path, *, batches: Callable[[int], Itera
                               keep_every=_cfg(ckpt_cfg, "keep_every"),
                               asynchronous=bool(_cfg(ckpt_cfg, "asynchronous", True)), report=report)
     every = int(_cfg(ckpt_cfg, "every_steps", 1000))
-    restored = checkpoints.restore_latest(*_targets(setup))
+    required = ("config.json",) + (("dataset_statistics.json",) if batches is None else ())
+    restored = checkpoints.restore_latest(*_targets(setup), required_assets=required)
     pipeline = None
     if restored is not None:
         frozen = split_params(restored.params, trainable_mask(restored.params, setup.model_config))[1]
