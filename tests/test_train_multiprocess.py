@@ -1,0 +1,92 @@
+"""Two processes on localhost (jax.distributed, coordinator 127.0.0.1), each feeding its half of the global
+batch to a (data 2, fsdp 2) mesh over their 4 devices, give the losses of one device; flag errors."""
+import json
+import os
+import socket
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from train import distributed
+
+from model_helpers import ROOT, config_path
+
+STEPS = 2
+WORKER = """
+import os, sys, json
+sys.path.insert(0, {tests!r})
+os.environ["XLA_FLAGS"] = os.environ["XLA_FLAGS"].replace("device_count=8", "device_count=2")
+import conftest  # XLA flags (2 devices per process here) and the compile cache
+import jax
+from train import distributed
+assert distributed.initialize("127.0.0.1:{port}", 2, int(sys.argv[1]))
+import test_train_multiprocess as t
+print("RESULT " + json.dumps(t.losses({{"data": 2, "fsdp": 2}}, jax.process_index(), jax.process_count())), flush=True)
+"""
+
+
+def losses(mesh_config, process_index: int = 0, process_count: int = 1) -> list[float]:
+    """Losses of STEPS train steps on a fixed global batch of 8; this process feeds rows of its share."""
+    from svla_jax import sharding
+    from svla_jax.config_loader import load_config
+    from svla_jax.data.placement import place_on_mesh
+    from svla_jax.models.policy import example_batch
+    from train import loop
+
+    config = load_config(config_path("semanticvla"))
+    setup = loop.build(config, sharding.make_mesh(mesh_config))
+    state = setup.init(jax.random.PRNGKey(0))
+    batch = jax.device_get(example_batch(setup.model_config, 8, config.prompt_len, config.text_len,
+                                         key=jax.random.PRNGKey(1)))
+    share = 8 // process_count
+    local = {k: v[process_index * share:(process_index + 1) * share] for k, v in batch.items()}
+    out = []
+    for _ in range(STEPS):
+        state, metrics = setup.step(state, place_on_mesh(local, setup.mesh), jax.random.PRNGKey(2))
+        out.append(float(metrics["loss"]))
+    return out
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_give_the_loss_of_one():
+    script = WORKER.format(tests=str(ROOT / "tests"), port=_free_port())
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "tests") + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    procs = [subprocess.Popen([sys.executable, "-c", script, str(i)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for i in range(2)]
+    reference = losses({"data": 1, "fsdp": 1})
+    results = []
+    for proc in procs:
+        out, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err[-3000:]
+        results.append(json.loads(next(l for l in out.splitlines() if l.startswith("RESULT "))[len("RESULT "):]))
+    for result in results:
+        np.testing.assert_allclose(result, reference, atol=1e-5, rtol=0)
+    assert reference[0] != reference[1]
+
+
+def test_distributed_flags_must_come_together():
+    with pytest.raises(ValueError, match=r"missing \['--process_id'\]"):
+        distributed.initialize("127.0.0.1:1234", 2, None)
+    with pytest.raises(ValueError, match="HOST:PORT"):
+        distributed.initialize("localhost", 2, 0)
+    with pytest.raises(ValueError, match="not in"):
+        distributed.initialize("127.0.0.1:1", 2, 2)
+
+
+def test_cluster_detection(monkeypatch):
+    for name in ("SLURM_NTASKS", "SLURM_PROCID", "OMPI_COMM_WORLD_SIZE", "TPU_WORKER_HOSTNAMES"):
+        monkeypatch.delenv(name, raising=False)
+    assert distributed.detected_cluster() is None
+    monkeypatch.setenv("OMPI_COMM_WORLD_SIZE", "4")
+    assert distributed.detected_cluster() == "openmpi"
+    monkeypatch.setenv("SLURM_NTASKS", "2")
+    monkeypatch.setenv("SLURM_PROCID", "1")
+    assert distributed.detected_cluster() == "slurm"
