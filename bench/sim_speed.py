@@ -34,19 +34,23 @@ def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool) -
     def body(state, action):
         state = jax.vmap(env.step)(state, action)
         checksum = env.render(state)[:, :, ::16, ::16].astype(jnp.float32).mean() if render else 0.0
-        return state, (state.data.qpos[:, 0].mean(), checksum)
+        # contact / constraint buffer use (MJX-warp: one contact buffer shared by all worlds)
+        return state, (jnp.max(state.data._impl.nacon), jnp.max(state.data._impl.nefc), checksum)
 
     rollout = jax.jit(lambda s, a: jax.lax.scan(body, s, a))
     t0 = time.perf_counter()
     jax.block_until_ready(rollout(states, actions))
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    final, (qpos_trace, checksums) = jax.block_until_ready(rollout(states, actions))
+    final, (contacts, constraints, checksums) = jax.block_until_ready(rollout(states, actions))
     seconds = time.perf_counter() - t0
     return {"worlds": num_worlds, "render": render, "cameras": list(env.cameras) if render else [],
             "image_size": image_size if render else None, "steps": steps, "seconds": seconds,
             "env_steps_per_s": num_worlds * steps / seconds, "ms_per_control_step": 1e3 * seconds / steps,
             "first_call_s": compile_s, "build_s": build_s, "device": str(jax.devices()[0]),
+            "peak_contacts_per_world": float(contacts.max()) / num_worlds, "contact_buffer_per_world":
+            env._contacts // num_worlds, "peak_constraints_per_world": int(constraints.max()),
+            "constraint_buffer_per_world": env._constraints,
             "image_checksum_finite": bool(jnp.all(jnp.isfinite(checksums))),
             "qpos_finite": bool(jnp.all(jnp.isfinite(final.data.qpos)))}
 

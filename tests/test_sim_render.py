@@ -94,3 +94,11 @@ def test_unknown_camera_is_an_error(env):
 
     with pytest.raises(ValueError, match=r"'frontcam'.*scene's cameras are"):
         CameraRenderer(env.mj_model, env.mx, 2, SIZE, cameras=("agentview", "frontcam"))
+
+
+def test_single_world_env_renders_an_unbatched_state(env):
+    single = make_env("spatial", 0, image_size=SIZE, num_worlds=1)
+    image = np.asarray(single.render(single.reset(0)))
+    assert image.shape == (2, SIZE, SIZE, 3)
+    batched = np.asarray(env.render(jax.vmap(env.reset)(jnp.zeros(2, jnp.int32))))
+    np.testing.assert_array_equal(image, batched[0])

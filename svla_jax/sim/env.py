@@ -162,11 +162,9 @@ class Env:
         """uint8 [num_worlds, len(cameras), image_size, image_size, 3]: the cameras' images (default
         agentview, robot0_eye_in_hand) flipped 180 degrees as LIBERO's evaluation gives them to the
         policy. Takes the whole batch (leading axis num_worlds), outside vmap; jittable, so it can sit
-        in a lax.scan body after `vmap(env.step)`. A single unbatched state works when num_worlds == 1.
+        in a lax.scan body after `vmap(env.step)`. With num_worlds == 1 a single unbatched state gives
+        [len(cameras), image_size, image_size, 3].
         """
-        if state.data.qpos.ndim == 1:
-            batched = jax.tree.map(lambda x: x[None], state.data)
-            return self.renderer().render(batched)[0]
         return self.renderer().render(state.data)
 
     def success(self, state: State) -> jnp.ndarray:

@@ -68,24 +68,34 @@ class CameraRenderer:
                                f"{self.image_size}x{self.image_size} image each")
 
     def render(self, data: mjx.Data) -> jnp.ndarray:
-        """data: batched mjx.Data, leading axis num_worlds, kinematics current (forwarded).
+        """data: batched mjx.Data, leading axis num_worlds, kinematics current (forwarded); with
+        num_worlds == 1 also a single unbatched Data.
 
-        Returns uint8 [num_worlds, n_cameras, H, W, 3], cameras in `self.cameras` order, flipped as
-        LIBERO's evaluation flips robosuite's observations (see module docstring). Jittable.
+        Returns uint8 [num_worlds, n_cameras, H, W, 3] ([n_cameras, H, W, 3] for unbatched data),
+        cameras in `self.cameras` order, flipped as LIBERO's evaluation flips robosuite's
+        observations (see module docstring). Jittable.
         """
         batch = data.qpos.shape[:-1]
+        if batch == () and self.num_worlds == 1:
+            data = mjx.refit_bvh(self.mx, data, self._pytree)
+            packed, _, _ = mjx.render(self.mx, data, self._pytree)
+            return self._images(packed.reshape(1, -1))[0]  # (nworld=1, pixels)
         if batch != (self.num_worlds,):
             raise ValueError(f"render takes the whole batch: data.qpos has batch shape {batch}, but the render "
                              f"context was created for ({self.num_worlds},) worlds; build the env with "
                              f"num_worlds={batch[0] if batch else 1} (and vmap step, not render)")
         data = jax.vmap(mjx.refit_bvh, in_axes=(None, 0, None))(self.mx, data, self._pytree)
         packed, _, _ = jax.vmap(mjx.render, in_axes=(None, 0, None))(self.mx, data, self._pytree)
+        return self._images(packed)
+
+    def _images(self, packed: jnp.ndarray) -> jnp.ndarray:
+        """packed (B, total_pixels) uint32 0xAARRGGBB -> uint8 (B, n_cameras, H, W, 3), flipped."""
         n = self.image_size * self.image_size
         images = []
         for offset in self._rgb_offsets:
-            pixels = jax.lax.dynamic_slice_in_dim(packed, offset, n, axis=1)  # (B, H*W) uint32 0xAARRGGBB
+            pixels = jax.lax.dynamic_slice_in_dim(packed, offset, n, axis=1)  # (B, H*W)
             rgb = jnp.stack([(pixels >> 16) & 0xFF, (pixels >> 8) & 0xFF, pixels & 0xFF], axis=-1)
-            images.append(rgb.astype(jnp.uint8).reshape(self.num_worlds, self.image_size, self.image_size, 3))
+            images.append(rgb.astype(jnp.uint8).reshape(-1, self.image_size, self.image_size, 3))
         upright = jnp.stack(images, axis=1)  # (B, C, H, W, 3), top row first
         robosuite_obs = upright[:, :, ::-1]  # OpenGL row order, as robosuite returns camera observations
         return robosuite_obs[:, :, ::-1, ::-1] if self.protocol_flip else robosuite_obs
