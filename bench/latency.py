@@ -47,13 +47,32 @@ def _emit(result: dict, out: str | None):
             f.write(line + "\n")
 
 
+def random_bf16_params(model, model_config, prompt_len: int, text_len: int):
+    """N(0, 0.02) bf16 weights of the right shapes, made on the device without compiling the model's
+    own initialiser (which would trace and compile the whole network once more)."""
+    import jax
+    import jax.numpy as jnp
+    from svla_jax.models import example_batch, init_params
+
+    batch = example_batch(model_config, 1, prompt_len, text_len)
+    shapes = jax.eval_shape(lambda: init_params(model, jax.random.PRNGKey(0), batch))
+    leaves, treedef = jax.tree.flatten(shapes)
+
+    @jax.jit
+    def make(key):
+        keys = jax.random.split(key, len(leaves))
+        return [0.02 * jax.random.normal(k, leaf.shape, jnp.bfloat16) for k, leaf in zip(keys, leaves)]
+
+    return jax.block_until_ready(jax.tree.unflatten(treedef, make(jax.random.PRNGKey(0))))
+
+
 def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attention_impl: str | None, out):
     import jax
     import jax.numpy as jnp
 
     sys.path.insert(0, ROOT)
     from svla_jax.config_loader import load_config
-    from svla_jax.models import SemanticVLA, SemanticVLAConfig, example_batch, init_params
+    from svla_jax.models import SemanticVLA, SemanticVLAConfig, example_batch
 
     overrides = ["model.dtype=bfloat16", f"prompt_len={prompt_len}"]
     if attention_impl:
@@ -62,10 +81,7 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
     model_config = SemanticVLAConfig.from_dict(config.model)
     model = SemanticVLA(model_config)
     start = time.time()
-    init_batch = example_batch(model_config, 1, prompt_len, config.text_len)
-    params = jax.jit(lambda k: jax.tree.map(lambda x: x.astype(jnp.bfloat16), init_params(model, k, init_batch)))(
-        jax.random.PRNGKey(0))
-    jax.block_until_ready(params)
+    params = random_bf16_params(model, model_config, prompt_len, config.text_len)
     init_seconds = time.time() - start
     forward = jax.jit(lambda p, b: model.apply({"params": p}, b))
     for batch_size in batches:
