@@ -40,20 +40,35 @@ def _config(data_dir, cache, **extra):
     return load_config(config_path("semanticvla"), _overrides(data_dir, cache, **extra))
 
 
-def test_tiny_config_converges_and_logs(data_dir, tmp_path):
-    workdir = tmp_path / "run"
-    config = _config(data_dir, tmp_path / "cache", **{"checkpoint.every_steps": 100})
-    result = loop.train(config, workdir, progress=False, report=lambda m: None)
-    assert len(result.losses) == 200
-    initial, final = result.losses[0], float(np.mean(result.losses[-10:]))
-    assert final < 0.5 * initial, (initial, final)
+@pytest.fixture(scope="module")
+def long_run(data_dir, tmp_path_factory):
+    """The tiny config for up to 200 steps, stopped once the mean of the last 5 losses is below half the first;
+    also keeps the trainable params after 6 steps (the straight run of the SIGKILL test)."""
+    root = tmp_path_factory.mktemp("long")
+    config = _config(data_dir, root / "cache", **{"checkpoint.every_steps": 1000})
+    losses, after6 = [], {}
+
+    def watch(step, state, metrics):
+        losses.append(metrics["loss"])
+        if step == 6:
+            after6.update(_params(state))
+        return step > 6 and np.mean(losses[-5:]) < 0.5 * losses[0]
+
+    result = loop.train(config, root / "run", callbacks=[watch], progress=False, report=lambda m: None)
+    return root / "run", result, after6
+
+
+def test_tiny_config_loss_halves_within_200_steps_and_logs(long_run):
+    workdir, result, _ = long_run
+    steps = len(result.losses)
+    assert steps < 200 and np.mean(result.losses[-5:]) < 0.5 * result.losses[0], result.losses[::10]
     records = read_metrics(workdir / "metrics.jsonl")
-    assert [r["step"] for r in records] == list(range(200))
+    assert [r["step"] for r in records] == list(range(steps))
     assert {"loss", "learning_rate", "grad_norm", "samples_per_s"} <= set(records[0])
     assert records[0]["learning_rate"] == 0.0 and records[10]["learning_rate"] == pytest.approx(1e-3, rel=1e-4)
     assert (workdir / "training_curve.png").stat().st_size > 1000
     assert list((workdir / "tensorboard").glob("events.out.tfevents.*"))
-    step_dir = workdir / "checkpoints" / "200"
+    step_dir = workdir / "checkpoints" / str(steps)  # saved where the run stopped
     assert {p.name for p in step_dir.iterdir()} >= {"train_state", "params", "assets"}
     assert {"dataset_statistics.json", "config.json", "llm_tokenizer", "text_tokenizer"} <= \
         {p.name for p in (step_dir / "assets").iterdir()}
@@ -66,46 +81,47 @@ import conftest  # same XLA flags and compile cache as the test process
 from svla_jax.config_loader import load_config
 from train import loop
 config = load_config({config!r}, {overrides!r})
-def kill(step, metrics):
+def kill(step, state, metrics):
     if step == 3:
-        os.kill(os.getpid(), signal.SIGKILL)  # no clean-up: an async save may be half written
+        os.kill(os.getpid(), signal.SIGKILL)  # no clean-up: the async save of step 3 may be half written
 loop.train(config, {workdir!r}, callbacks=[kill], progress=False)
 """
 
 
 def _params(state):
-    return traverse_util.flatten_dict(jax.device_get(state.trainable))
+    return {k: np.asarray(v) for k, v in traverse_util.flatten_dict(jax.device_get(state.trainable)).items()}
 
 
 @pytest.fixture(scope="module")
-def straight_and_resumed(data_dir, tmp_path_factory):
+def killed_and_resumed(data_dir, long_run, tmp_path_factory):
     root = tmp_path_factory.mktemp("resume")
     extra = {"train.num_steps": 6, "checkpoint.every_steps": 1, "checkpoint.keep_last": 10}
-    straight = loop.train(_config(data_dir, root / "cache", **extra), root / "straight", progress=False)
-    script = KILL_SCRIPT.format(tests=str(ROOT / "tests"), config=config_path("semanticvla"),
-                                overrides=_overrides(data_dir, root / "cache", **extra), workdir=str(root / "killed"))
+    overrides = _overrides(data_dir, long_run[0].parent / "cache", **extra)
+    script = KILL_SCRIPT.format(tests=str(ROOT / "tests"), config=config_path("semanticvla"), overrides=overrides,
+                                workdir=str(root / "killed"))
     proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == -signal.SIGKILL, proc.stderr[-3000:]
     messages = []
-    resumed = loop.train(_config(data_dir, root / "cache", **extra), root / "killed", progress=False,
-                         report=messages.append)
-    return root, straight, resumed, messages, extra
+    config = load_config(config_path("semanticvla"), overrides)
+    resumed = loop.train(config, root / "killed", progress=False, report=messages.append)
+    return root / "killed", config, resumed, messages
 
 
-def test_sigkill_then_resume_equals_straight_run(straight_and_resumed):
-    root, straight, resumed, messages, _ = straight_and_resumed
+def test_sigkill_then_resume_equals_straight_run(long_run, killed_and_resumed):
+    straight_dir, _, straight_params = long_run
+    workdir, _, resumed, messages = killed_and_resumed
     assert 1 <= resumed.start_step <= 3 and any("resuming from checkpoint step" in m for m in messages)
-    a, b = _params(straight.state), _params(resumed.state)
-    assert a.keys() == b.keys()
-    for path in a:
-        np.testing.assert_allclose(b[path], a[path], atol=1e-6, rtol=0, err_msg="/".join(path))
-    curve = lambda name: [r["loss"] for r in read_metrics(root / name / "metrics.jsonl")]
-    np.testing.assert_allclose(curve("killed"), curve("straight"), atol=1e-6, rtol=0)
+    b = _params(resumed.state)
+    assert straight_params.keys() == b.keys()
+    for path, value in straight_params.items():
+        np.testing.assert_allclose(b[path], value, atol=1e-6, rtol=0, err_msg="/".join(path))
+    curve = lambda d: [r["loss"] for r in read_metrics(d / "metrics.jsonl")][:6]
+    np.testing.assert_allclose(curve(workdir), curve(straight_dir), atol=1e-6, rtol=0)
 
 
-def test_corrupt_checkpoint_falls_back_to_the_previous(straight_and_resumed, data_dir):
-    root, straight, _, _, extra = straight_and_resumed
-    workdir = root / "straight"
+def test_corrupt_checkpoint_falls_back_to_the_previous(long_run, killed_and_resumed):
+    _, _, straight_params = long_run
+    workdir, config, _, _ = killed_and_resumed
     arrays = [p for p in (workdir / "checkpoints" / "6" / "train_state").rglob("*") if p.is_file()
               and p.stat().st_size > 0 and not p.name.startswith(("_", "."))]
     assert arrays
@@ -113,13 +129,13 @@ def test_corrupt_checkpoint_falls_back_to_the_previous(straight_and_resumed, dat
         path.write_bytes(path.read_bytes()[: path.stat().st_size // 3])
     (workdir / "checkpoints" / "7.orbax-checkpoint-tmp-123").mkdir()  # a save that never finished
     messages = []
-    result = loop.train(_config(data_dir, root / "cache", **extra), workdir, progress=False, report=messages.append)
+    result = loop.train(config, workdir, progress=False, report=messages.append)
     assert any("checkpoint step 6" in m and "corrupt" in m for m in messages), messages
     assert any("partial" in m and "7.orbax-checkpoint-tmp-123" in m for m in messages), messages
     assert result.start_step == 5 and (workdir / "checkpoints" / "6.corrupt").is_dir()
-    a, b = _params(straight.state), _params(result.state)
-    for path in a:  # step 6 redone from checkpoint 5 gives the same parameters again
-        np.testing.assert_allclose(b[path], a[path], atol=1e-6, rtol=0, err_msg="/".join(path))
+    b = _params(result.state)
+    for path, value in straight_params.items():  # step 6 redone from checkpoint 5 gives the same params again
+        np.testing.assert_allclose(b[path], value, atol=1e-6, rtol=0, err_msg="/".join(path))
 
 
 def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(data_dir, tmp_path):

@@ -61,7 +61,9 @@ def test_two_processes_give_the_loss_of_one():
     env = dict(os.environ, PYTHONPATH=str(ROOT / "tests") + os.pathsep + os.environ.get("PYTHONPATH", ""))
     procs = [subprocess.Popen([sys.executable, "-c", script, str(i)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True) for i in range(2)]
-    reference = losses({"data": 1, "fsdp": 1})
+    from test_train_step import reference_run  # the same 2 steps on 1 device (cached across the test files)
+
+    reference = reference_run(True)[2]
     results = []
     for proc in procs:
         out, err = proc.communicate(timeout=300)

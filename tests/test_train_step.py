@@ -1,5 +1,7 @@
 """The train step: a (2, 4) mesh equals 1 device, pmap equals jit, gradient accumulation equals the
 full batch, only trainable leaves change and carry optimizer state; sharding rules."""
+import functools
+
 import flax.traverse_util as traverse_util
 import jax
 import jax.numpy as jnp
@@ -45,10 +47,16 @@ def _assert_trees_close(a, b, atol):
                                    rtol=0, err_msg="/".join(path))
 
 
+@functools.lru_cache(maxsize=None)
+def reference_run(noise: bool = True):
+    """(setup, state, losses) of 2 steps on 1 device; shared with test_train_multiprocess."""
+    config = _config() if noise else _config(**{"model.similarity_noise_std": 0.0})
+    return _run(config, sharding.make_mesh({"data": 1, "fsdp": 1}))
+
+
 @pytest.fixture(scope="module")
 def one_device():
-    config = _config()
-    return _run(config, sharding.make_mesh({"data": 1, "fsdp": 1}))
+    return reference_run(True)
 
 
 def test_mesh_2x4_equals_one_device(one_device):
@@ -81,7 +89,7 @@ def test_only_trainable_leaves_change_and_have_optimizer_state(one_device):
 
 def test_pmap_equals_jit():
     config = _config(**{"model.similarity_noise_std": 0.0})  # per-device noise draws would differ from global ones
-    setup, reference, reference_losses = _run(config, sharding.make_mesh({"data": 1, "fsdp": 1}))
+    setup, reference, reference_losses = reference_run(noise=False)
     devices = jax.local_devices()[:4]
     step = pmap_train_step(setup.model, setup.optimizer, setup.schedule)
     state = replicate(jax.device_get(setup.init(jax.random.PRNGKey(0))), devices)
@@ -98,7 +106,7 @@ def test_pmap_equals_jit():
 def test_gradient_accumulation_equals_full_batch():
     base = {"model.similarity_noise_std": 0.0}
     mesh = sharding.make_mesh({"data": 1, "fsdp": 1})
-    _, full, full_losses = _run(_config(**base), mesh)
+    _, full, full_losses = reference_run(noise=False)
     _, accumulated, accumulated_losses = _run(_config(**base, **{"train.accum_steps": 2}), mesh)
     np.testing.assert_allclose(accumulated_losses, full_losses, atol=1e-5, rtol=0)
     _assert_trees_close(accumulated.trainable, full.trainable, 1e-5)

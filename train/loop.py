@@ -154,12 +154,15 @@ class TrainResult:
 
 
 def train(config, workdir: str | pathlib.Path, *, batches: Callable[[int], Iterator[dict]] | None = None,
-          callbacks: Iterable[Callable[[int, dict], None]] = (), report: Callable[[str], None] = print,
+          callbacks: Iterable[Callable[[int, TrainState, dict], bool | None]] = (),
+          report: Callable[[str], None] = print,
           progress: bool = True) -> TrainResult:
     """Trains to config.train.num_steps in `workdir` (resuming from its latest checkpoint).
 
     batches: start_step -> iterator of host-local numpy batches (default: the data pipeline of
-    config.data); callbacks: called as cb(step, metrics) after every step (step = batches done).
+    config.data); callbacks: called as cb(step, state, metrics) after every step (step = batches done;
+    `state` is donated to the next step, so copy what you keep); one returning True ends the run there,
+    with a checkpoint of that step.
     """
     workdir = pathlib.Path(workdir).absolute()
     workdir.mkdir(parents=True, exist_ok=True)
@@ -223,11 +226,13 @@ def train(config, workdir: str | pathlib.Path, *, batches: Callable[[int], Itera
             losses.append(metrics["loss"])
             logger.log(step, metrics)
             done = step + 1
-            if done % every == 0 or done == num_steps:
+            stop = any([bool(callback(done, state, metrics)) for callback in callbacks])
+            if done % every == 0 or done == num_steps or stop:
                 checkpoints.save(done, {"step": state.step, "trainable": state.trainable, "opt_state": state.opt_state},
                                  merge_params(state.trainable, state.frozen), assets_dir)
-            for callback in callbacks:
-                callback(done, metrics)
+            if stop:
+                report(f"stopped by a callback after step {done}")
+                break
     finally:
         checkpoints.close()
         curve = logger.close()
