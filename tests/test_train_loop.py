@@ -75,16 +75,15 @@ def test_tiny_config_loss_halves_within_200_steps_and_logs(long_run):
 
 
 KILL_SCRIPT = """
-import os, signal, sys
+import functools, os, signal, sys
 sys.path.insert(0, {tests!r})
 import conftest  # same XLA flags and compile cache as the test process
-from svla_jax.config_loader import load_config
-from train import loop
-config = load_config({config!r}, {overrides!r})
+from train import loop, main
 def kill(step, state, metrics):
     if step == 3:
         os.kill(os.getpid(), signal.SIGKILL)  # no clean-up: the async save of step 3 may be half written
-loop.train(config, {workdir!r}, callbacks=[kill], progress=False)
+loop.train = functools.partial(loop.train, callbacks=[kill])
+sys.exit(main.main({argv!r}))  # the CLI, as a user runs it
 """
 
 
@@ -97,8 +96,9 @@ def killed_and_resumed(data_dir, long_run, tmp_path_factory):
     root = tmp_path_factory.mktemp("resume")
     extra = {"train.num_steps": 6, "checkpoint.every_steps": 1, "checkpoint.keep_last": 10}
     overrides = _overrides(data_dir, long_run[0].parent / "cache", **extra)
-    script = KILL_SCRIPT.format(tests=str(ROOT / "tests"), config=config_path("semanticvla"), overrides=overrides,
-                                workdir=str(root / "killed"))
+    argv = ["--config", config_path("semanticvla"), "--workdir", str(root / "killed"), "--no_progress"] + \
+        [f"--config.{o}" for o in overrides]
+    script = KILL_SCRIPT.format(tests=str(ROOT / "tests"), argv=argv)
     proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert proc.returncode == -signal.SIGKILL, proc.stderr[-3000:]
     messages = []
@@ -163,3 +163,41 @@ def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(data_dir, tmp
                          report=messages.append)
     assert resumed.start_step == 4 and all(np.isfinite(resumed.losses)), "\n".join(messages)
     pipeline.close()
+
+
+def test_cli_reports_a_bad_config_key(tmp_path, capsys):
+    from train import main
+
+    code = main.main(["--config", config_path("semanticvla"), "--workdir", str(tmp_path), "--config.train.nope=1"])
+    assert code == 2 and "unknown config key 'train.nope'" in capsys.readouterr().err
+
+
+def test_init_from_a_ported_checkpoint(tmp_path):
+    from svla_jax.port.checkpoint import save_ported
+
+    config = load_config(config_path("semanticvla"))
+    setup = loop.build(config, sharding_mesh())
+    state = setup.init(jax.random.PRNGKey(0))
+    # a port of the LLM's base weights and of one trainable projector leaf, with recognisable values
+    flat = {}
+    for half in ("frozen", "trainable"):
+        for path, leaf in traverse_util.flatten_dict(jax.device_get(getattr(state, half))).items():
+            if path[0] == "llm" and path[-1] != "lora_a" and path[-1] != "lora_b" or path[:2] == ("projector", "fc1"):
+                flat["/".join(path)] = np.full(leaf.shape, 0.25, np.float32)
+    save_ported(tmp_path / "port", flat, {"format": "test", "lora": None})
+    loaded = loop.load_init_from(str(tmp_path / "port"), setup, state)
+    for half in ("frozen", "trainable"):
+        before = traverse_util.flatten_dict(jax.device_get(getattr(state, half)))
+        after = traverse_util.flatten_dict(jax.device_get(getattr(loaded, half)))
+        for path, value in after.items():
+            expected = 0.25 if "/".join(path) in flat else before[path]
+            np.testing.assert_array_equal(np.asarray(value, np.float32), np.broadcast_to(
+                np.asarray(expected, np.float32), value.shape), err_msg="/".join(path))
+            assert value.dtype == before[path].dtype
+    assert any(k.startswith("projector/fc1") for k in flat) and any(k.startswith("llm/layers_0") for k in flat)
+
+
+def sharding_mesh():
+    from svla_jax import sharding
+
+    return sharding.make_mesh({"data": 1, "fsdp": 1})
