@@ -220,7 +220,7 @@ def bench_torch(batch_size: int, steps: int, tiny: bool) -> dict:
         step_ms=round(1e3 * step_s, 2), step_ms_all=[round(1e3 * t, 2) for t in times],
         samples_per_s=round(batch_size / step_s, 2),
         peak_memory_gib=round(torch.cuda.max_memory_allocated() / 2**30, 2) if device == "cuda" else None,
-        loss=float(holder["loss"]),
+        loss=float(holder["loss"].detach()),
     )
 
 
