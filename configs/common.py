@@ -55,6 +55,7 @@ def semanticvla() -> ml_collections.ConfigDict:
         dtype="bfloat16",
         attention_impl=None,
         remat=False,
+        remat_policy="nothing_saveable",  # jax.checkpoint_policies name, used when remat=True
         lora=dict(rank=64, alpha=128.0, targets=LORA_TARGETS),
     ))
     # Sequence lengths of the text inputs (prompt for the LLM, instruction for the SigLIP text tower).

@@ -54,9 +54,14 @@ def test_grad_runs_and_respects_freezing(name):
 
 def test_remat_gives_the_same_gradients():
     _, _, model, params, batch = tiny("semanticvla")
-    _, _, remat_model, _, _ = tiny("semanticvla", **{"model.remat": "true"})
-    assert remat_model.config.remat and not model.config.remat
+    remat_models = [tiny("semanticvla", **{"model.remat": "true", "model.remat_policy": policy})[2]
+                    for policy in ("nothing_saveable", "dots_with_no_batch_dims_saveable")]
+    assert all(m.config.remat for m in remat_models) and not model.config.remat
     params = _with_nonzero_lora_b(params)
-    grads = [jax.jit(jax.grad(lambda p, b: loss_fn(m, p, b, train=False)))(params, batch) for m in (model, remat_model)]
-    for a, b in zip(jax.tree.leaves(grads[0]), jax.tree.leaves(grads[1])):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
+    grad = lambda m: jax.jit(jax.grad(lambda p, b: loss_fn(m, p, b, train=False)))(params, batch)
+    reference = jax.tree.leaves(grad(model))
+    for remat_model in remat_models:
+        for a, b in zip(reference, jax.tree.leaves(grad(remat_model))):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
+    with pytest.raises(ValueError, match="checkpoint_policies"):
+        tiny("semanticvla", **{"model.remat": "true", "model.remat_policy": "save_everything_please"})

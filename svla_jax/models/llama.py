@@ -3,7 +3,8 @@ mlp/{gate,up,down}_proj, input_layernorm, post_attention_layernorm}`, `norm`, `l
 
 RoPE (rotate-half convention, as HF), RMSNorm, optional grouped KV heads. The decoder takes input
 embeddings and a boolean mask from `masks.attention_mask`, since the policy builds its own multimodal
-sequence. `remat` rematerialises each layer in the backward pass.
+sequence. `remat` rematerialises each layer in the backward pass, keeping what `remat_policy`
+(a jax.checkpoint_policies name) saves.
 """
 from __future__ import annotations
 
@@ -120,10 +121,17 @@ class Llama(nn.Module):
     dtype: Any = jnp.float32
     attention_impl: str | None = None
     remat: bool = False
+    remat_policy: str = "nothing_saveable"  # a name in jax.checkpoint_policies
 
     def setup(self):
         c = self.config
-        layer = nn.remat(LlamaLayer, static_argnums=()) if self.remat else LlamaLayer
+        layer = LlamaLayer
+        if self.remat:
+            policy = getattr(jax.checkpoint_policies, self.remat_policy, None)
+            if policy is None or not callable(policy):
+                raise ValueError(f"remat_policy {self.remat_policy!r} is not in jax.checkpoint_policies; try "
+                                 "'nothing_saveable', 'dots_saveable' or 'dots_with_no_batch_dims_saveable'")
+            layer = nn.remat(LlamaLayer, policy=policy)
         self.embed_tokens = nn.Embed(c.vocab_size, c.width, embedding_init=nn.initializers.normal(0.02))
         self.layers = [layer(c, self.lora, self.dtype, self.attention_impl) for _ in range(c.depth)]
         self.norm = RMSNorm(c.norm_eps, self.dtype)

@@ -71,6 +71,7 @@ class SemanticVLAConfig:
     dtype: str = "float32"
     attention_impl: str | None = None
     remat: bool = False
+    remat_policy: str = "nothing_saveable"
     lora: LoRAConfig = NO_LORA
 
     def __post_init__(self):
@@ -196,7 +197,7 @@ class SemanticVLA(nn.Module):
         dtype, impl = c.compute_dtype, c.attention_impl
         self.dino = VisionTower(c.dino, c.lora, dtype, impl)
         self.siglip = VisionTower(c.siglip, c.lora, dtype, impl)
-        self.llm = Llama(c.llm, c.lora, dtype, impl, c.remat)
+        self.llm = Llama(c.llm, c.lora, dtype, impl, c.remat, c.remat_policy)
         if c.text is not None and "id" in (c.dino_pruner, c.siglip_pruner):
             self.siglip_text = SiglipTextTower(c.text, dtype, impl)
         for tower in TOWERS:
