@@ -83,12 +83,14 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
     start = time.time()
     params = random_bf16_params(model, model_config, prompt_len, config.text_len)
     init_seconds = time.time() - start
+    print(f"[{name}] random bf16 weights in {init_seconds:.1f} s", file=sys.stderr, flush=True)
     forward = jax.jit(lambda p, b: model.apply({"params": p}, b))
     for batch_size in batches:
         batch = example_batch(model_config, batch_size, prompt_len, config.text_len, key=jax.random.PRNGKey(1))
         start = time.time()
         compiled = forward.lower(params, batch).compile()
         compile_seconds = time.time() - start
+        print(f"[{name}] batch {batch_size} compiled in {compile_seconds:.1f} s", file=sys.stderr, flush=True)
         seconds = _median_seconds(lambda: jax.block_until_ready(compiled(params, batch)), runs)
         _emit(dict(framework="jax", config=name, batch=batch_size, latency_ms=round(seconds * 1e3, 3),
                    actions_per_s=round(batch_size * model_config.action_chunk / seconds, 1),
