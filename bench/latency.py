@@ -1,7 +1,8 @@
 """Inference latency and throughput of the full-size policies, with a PyTorch eager reference.
 
     python -m bench.latency [--configs semanticvla,semanticvla_lite,openvla_oft] [--batches 1,8,64]
-                            [--runs 50] [--prompt-len 24] [--torch] [--out results.json]
+                            [--runs 50] [--prompt-len 24] [--attention-impl cudnn] [--int8] [--torch]
+                            [--out results.json]
 
 Random weights in bf16, two 224 px images, K=8. Latency is the median of `--runs` synchronised
 calls after warm-up; throughput is actions/s = batch * K / median time. With --torch, the same
@@ -66,7 +67,8 @@ def random_bf16_params(model, model_config, prompt_len: int, text_len: int):
     return jax.block_until_ready(jax.tree.unflatten(treedef, make(jax.random.PRNGKey(0))))
 
 
-def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attention_impl: str | None, out):
+def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attention_impl: str | None, out,
+              int8: bool = False):
     import jax
     import jax.numpy as jnp
 
@@ -84,6 +86,19 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
     params = random_bf16_params(model, model_config, prompt_len, config.text_len)
     init_seconds = time.time() - start
     print(f"[{name}] random bf16 weights in {init_seconds:.1f} s", file=sys.stderr, flush=True)
+    action_error = None
+    if int8:  # weight-only int8, with its action error against the bf16 weights it came from
+        from svla_jax.models.lora import merge_lora
+        from svla_jax.models.quantize import quantize_int8
+
+        model = SemanticVLA(model_config.without_lora())
+        params = jax.jit(lambda p: merge_lora(p, model_config.lora))(params)
+        quantized = jax.jit(quantize_int8)(params)
+        check = example_batch(model_config, 8, prompt_len, config.text_len, key=jax.random.PRNGKey(2))
+        apply = jax.jit(lambda p, b: model.apply({"params": p}, b))
+        error = jnp.abs(apply(quantized, check) - apply(params, check))
+        action_error = dict(mean=float(error.mean()), max=float(error.max()))
+        params = quantized
     forward = jax.jit(lambda p, b: model.apply({"params": p}, b))
     for batch_size in batches:
         batch = example_batch(model_config, batch_size, prompt_len, config.text_len, key=jax.random.PRNGKey(1))
@@ -96,6 +111,7 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
                    actions_per_s=round(batch_size * model_config.action_chunk / seconds, 1),
                    llm_seq_len=model_config.seq_len(prompt_len), compile_s=round(compile_seconds, 1),
                    init_s=round(init_seconds, 1), attention_impl=attention_impl or "default",
+                   weights="int8" if int8 else "bf16", int8_action_error_vs_bf16=action_error,
                    device=str(jax.devices()[0].device_kind), jax=jax.__version__), out)
 
 
@@ -179,6 +195,7 @@ def main(argv=None):
     parser.add_argument("--prompt-len", type=int, default=24)
     parser.add_argument("--attention-impl", default=None, choices=[None, "xla", "cudnn"])
     parser.add_argument("--torch", action="store_true", help="also measure the PyTorch eager reference")
+    parser.add_argument("--int8", action="store_true", help="weight-only int8 (reports its action error vs bf16)")
     parser.add_argument("--part", choices=["jax", "torch"], default=None, help=argparse.SUPPRESS)
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
@@ -186,7 +203,7 @@ def main(argv=None):
     names = args.configs.split(",")
     if args.part == "jax":
         for name in names:
-            bench_jax(name, batches, args.runs, args.prompt_len, args.attention_impl, args.out)
+            bench_jax(name, batches, args.runs, args.prompt_len, args.attention_impl, args.out, args.int8)
         return
     if args.part == "torch":
         for name in names:
@@ -197,6 +214,7 @@ def main(argv=None):
     common = ["--batches", args.batches, "--runs", str(args.runs), "--prompt-len", str(args.prompt_len)]
     common += ["--out", args.out] if args.out else []
     jax_args = ["--attention-impl", args.attention_impl] if args.attention_impl else []
+    jax_args += ["--int8"] if args.int8 else []
     for name in names:
         run = lambda part, extra: subprocess.run([sys.executable, "-m", "bench.latency", "--part", part,
                                                   "--configs", name, *common, *extra], cwd=ROOT, check=True)

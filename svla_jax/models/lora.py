@@ -78,6 +78,8 @@ class Dense(nn.Module):
         kernel = self.param("kernel", self.kernel_init, (fan_in, self.features), self.param_dtype)
         x = x.astype(self.dtype)
         y = jnp.einsum("...i,io->...o", x, kernel.astype(self.dtype))
+        if self.has_variable("params", "kernel_scale"):  # weight-only int8 (see quantize.py)
+            y = y * self.get_variable("params", "kernel_scale").astype(self.dtype)
         if self.use_bias:
             bias_init = self.bias_init or torch_bias_init(fan_in)
             bias = self.param("bias", bias_init, (self.features,), self.param_dtype)
