@@ -2,7 +2,6 @@
 trainable ones a nonzero one."""
 import flax
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
