@@ -1,0 +1,153 @@
+"""A policy for evaluation from a training run or a ported checkpoint: config, params, statistics, tokenizers.
+
+    policy = load_policy("runs/svla")                                  # latest step of a training workdir
+    policy = load_policy("runs/svla/checkpoints/4000")                 # one step
+    policy = load_policy("ported/oft", config="configs/openvla_oft.py", assets="ported/oft_assets")
+
+A training checkpoint (svla_jax/checkpoint.py) carries everything: params/ and assets/ (config.json,
+dataset_statistics.json, llm_tokenizer/, text_tokenizer/). A `python -m svla_jax.port` directory carries
+only weights, so it needs `config` (the variant it was ported for) and `assets` (a directory with
+dataset_statistics.json and the two tokenizer directories, e.g. the assets/ of any run on the same data).
+Config overrides (`model.dtype=bfloat16`, `model.attention_impl=cudnn`) apply to the model that runs.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+from typing import Iterable, Mapping
+
+import jax
+import ml_collections
+import numpy as np
+
+from svla_jax.config_loader import apply_override, load_config
+from svla_jax.data.statistics import STATISTICS_FILE, load_statistics
+from svla_jax.data.tokenization import Tokenizers, load_tokenizers, resolve_pad_id
+from svla_jax.models.policy import SemanticVLA, SemanticVLAConfig
+
+
+class PolicyLoadError(ValueError):
+    pass
+
+
+@dataclasses.dataclass
+class LoadedPolicy:
+    config: ml_collections.ConfigDict
+    model_config: SemanticVLAConfig
+    model: SemanticVLA
+    params: dict  # jax arrays on the default device
+    statistics: dict  # {dataset name: OpenVLA-format entry}
+    tokenizers: Tokenizers
+    llm_pad_id: int
+    text_pad_id: int
+    source: str  # what was loaded, for the report
+    step: int | None  # the training step, for a training checkpoint
+
+
+def _step_dir(path: pathlib.Path) -> pathlib.Path | None:
+    """The checkpoint step directory that `path` names (a workdir: its latest readable step), or None."""
+    if (path / "params").is_dir() and (path / "assets").is_dir():
+        return path
+    root = path / "checkpoints" if (path / "checkpoints").is_dir() else path
+    steps = sorted((int(p.name) for p in root.iterdir() if p.name.isdigit() and (p / "params").is_dir()),
+                   reverse=True) if root.is_dir() else []
+    return root / str(steps[0]) if steps else None
+
+
+def _restore_params(directory: pathlib.Path) -> dict:
+    """An Orbax PyTree of arrays restored onto the default device in its stored dtypes."""
+    import orbax.checkpoint as ocp
+
+    checkpointer = ocp.StandardCheckpointer()
+    try:
+        metadata = checkpointer.metadata(directory)
+        tree = getattr(metadata, "item_metadata", metadata)
+        tree = getattr(tree, "tree", tree)
+        device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+        target = jax.tree.map(lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype, sharding=device), tree)
+        return checkpointer.restore(directory, target)
+    except Exception as error:  # noqa: BLE001  (a truncated or foreign directory: name it)
+        raise PolicyLoadError(f"cannot restore the params in {directory}: {type(error).__name__}: "
+                              f"{str(error).splitlines()[0][:400]}") from error
+
+
+def _config_from_json(path: pathlib.Path) -> ml_collections.ConfigDict:
+    try:
+        return ml_collections.ConfigDict(json.loads(path.read_text()))
+    except (OSError, ValueError) as error:
+        raise PolicyLoadError(f"{path} is not a readable config: {error}") from error
+
+
+def load_policy(checkpoint: str | pathlib.Path, *, config: str | None = None, assets: str | None = None,
+                overrides: Iterable[str] = ()) -> LoadedPolicy:
+    """See the module docstring. Errors name the path and what is missing."""
+    path = pathlib.Path(checkpoint).expanduser().absolute()
+    if not path.exists():
+        raise PolicyLoadError(f"checkpoint {path} does not exist; give a training workdir, a "
+                              f"<workdir>/checkpoints/<step> directory, or a `python -m svla_jax.port` output")
+    step_dir = _step_dir(path)
+    step = None
+    if step_dir is not None:
+        assets_dir = pathlib.Path(assets).absolute() if assets else step_dir / "assets"
+        cfg = load_config(config) if config else _config_from_json(step_dir / "assets" / "config.json")
+        for override in overrides:
+            apply_override(cfg, override)
+        params = _restore_params(step_dir / "params")
+        source, step = str(step_dir), int(step_dir.name) if step_dir.name.isdigit() else None
+    elif (path / "port_config.json").is_file():
+        if not config or not assets:
+            raise PolicyLoadError(f"{path} is a ported checkpoint (weights only): also give --config (the variant "
+                                  f"it was ported for) and --assets (a directory with {STATISTICS_FILE}, "
+                                  f"llm_tokenizer/ and text_tokenizer/)")
+        assets_dir = pathlib.Path(assets).absolute()
+        cfg = load_config(config, overrides)
+        params = _ported_params(path, cfg)
+        source = str(path)
+    else:
+        raise PolicyLoadError(f"{path} holds no checkpoint: expected <step>/params and <step>/assets (training), "
+                              f"checkpoints/<step>/ under a workdir, or port_config.json (svla_jax.port)")
+    model_config = SemanticVLAConfig.from_dict(cfg.model)
+    statistics = load_statistics(assets_dir)
+    if not all((assets_dir / name).is_dir() for name in ("llm_tokenizer", "text_tokenizer")):
+        raise PolicyLoadError(f"{assets_dir} lacks llm_tokenizer/ or text_tokenizer/ (saved with every training "
+                              f"checkpoint); give --assets pointing at a directory that has both")
+    tokenizers = load_tokenizers(assets_dir)
+    data = cfg.get("data") or {}
+    llm_pad = resolve_pad_id(tokenizers.llm, data.get("llm_pad_id"), "llm_pad_id")
+    text_pad = resolve_pad_id(tokenizers.text, data.get("text_pad_id"), "text_pad_id")
+    return LoadedPolicy(cfg, model_config, SemanticVLA(model_config), params, statistics, tokenizers, llm_pad,
+                        text_pad, source, step)
+
+
+def _ported_params(path: pathlib.Path, cfg) -> dict:
+    """A fresh full param tree (the model's dtype) with the ported leaves overlaid (svla_jax.port)."""
+    import jax.numpy as jnp
+
+    from svla_jax.models.policy import example_batch, init_params
+    from svla_jax.port import load_ported, merge_into
+
+    model_config = SemanticVLAConfig.from_dict(cfg.model)
+    model = SemanticVLA(model_config)
+    fresh = jax.jit(lambda key: init_params(model, key, example_batch(model_config, 1, 4)))(jax.random.PRNGKey(0))
+    ported, meta = load_ported(path)
+    lora_scale = model_config.lora.scale if model_config.lora.enabled else None
+    merged = merge_into(fresh, ported, lora_scale=lora_scale, meta=meta)
+    return jax.tree.map(lambda new, old: jnp.asarray(np.asarray(new), old.dtype), merged, fresh)
+
+
+def statistics_for(policy: LoadedPolicy, unnorm_key: str | None, suite: str) -> tuple[str, Mapping]:
+    """(dataset name, entry) used to (un)normalise: `unnorm_key`, else the suite's own dataset
+    (libero_<suite>_no_noops), else the only one; an error lists the choices otherwise."""
+    names = sorted(policy.statistics)
+    if unnorm_key:
+        if unnorm_key not in policy.statistics:
+            raise PolicyLoadError(f"--unnorm-key {unnorm_key!r} is not in the checkpoint's statistics; "
+                                  f"choose one of {names}")
+        return unnorm_key, policy.statistics[unnorm_key]
+    own = f"libero_{suite}_no_noops"
+    if own in policy.statistics:
+        return own, policy.statistics[own]
+    if len(names) == 1:
+        return names[0], policy.statistics[names[0]]
+    raise PolicyLoadError(f"the checkpoint has statistics of {names} and none is {own!r}; pick one with --unnorm-key")

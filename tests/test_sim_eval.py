@@ -1,0 +1,72 @@
+"""python -m eval.main end to end: a tiny trained checkpoint evaluated in MJX LIBERO worlds (CPU)."""
+import json
+
+import pytest
+
+from eval import main as eval_main
+from svla_jax.config_loader import load_config
+from svla_jax.data.synthetic import synthetic_episodes
+from svla_jax.data.write import write_dataset
+from train import loop
+
+from model_helpers import config_path
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("eval")
+    write_dataset(synthetic_episodes(seed=3, num_episodes=2, steps=(8, 10), image_size=64), root / "data", "suite_a",
+                  episodes_per_shard=2)
+    overrides = {"data.data_dir": str(root / "data"), "data.datasets": "suite_a", "data.stats_cache_dir":
+                 str(root / "cache"), "data.num_workers": 1, "mesh.data": 1, "mesh.fsdp": 1, "train.num_steps": 2}
+    config = load_config(config_path("semanticvla"), [f"{k}={v}" for k, v in overrides.items()])
+    loop.train(config, root / "run", progress=False, report=lambda m: None)
+    return root / "run"
+
+
+ARGS = ["--suite", "spatial", "--tasks", "0", "--trials", "2", "--max-steps", "6", "--wait-steps", "2",
+        "--exec-steps", "3", "--image-size", "56", "--video-trials", "1", "--no-progress"]
+
+
+def test_eval_main_runs_and_resumes(run_dir, tmp_path, capsys):
+    out = tmp_path / "eval"
+    assert eval_main.main(["--checkpoint", str(run_dir), "--out", str(out)] + ARGS) == 0
+    printed = capsys.readouterr().out
+    assert "success rate" in printed and "spatial/0" in printed
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["trials"] == 2 and summary["step"] == 2 and 0.0 <= summary["success_rate"] <= 1.0
+    row = json.loads((out / "results.jsonl").read_text().splitlines()[0])
+    assert row["env_steps"] == 2 * (2 + 2 * 3) and row["statistics"] == "suite_a" and row["center_crop"] is True
+    assert len(row["success_steps"]) == 2 and not row["nonfinite_action_trials"]
+    for name in ("success_rates.png", "spatial_00.png", "spatial_00.gif"):
+        assert (out / name).stat().st_size > 100, name
+    # a rerun in the same --out finds the task done and only rewrites the summary
+    assert eval_main.main(["--checkpoint", str(run_dir), "--out", str(out)] + ARGS) == 0
+    assert "1 of 1 tasks already evaluated" in capsys.readouterr().out
+    assert len((out / "results.jsonl").read_text().splitlines()) == 1
+
+
+@pytest.mark.parametrize("extra,message", [
+    (["--suite", "kitchen"], "unknown LIBERO suite 'kitchen'; valid suites"),
+    (["--tasks", "11"], "unknown task '11' in LIBERO suite 'spatial'"),
+    (["--trials", "51"], "--trials 51 exceeds the 50 packaged initial states"),
+    (["--unnorm-key", "libero_goal_no_noops"], "is not in the checkpoint's statistics; choose one of ['suite_a']"),
+    (["--exec-steps", "9"], "exceeds the policy's chunk of 8"),
+    (["--config.model.no_such_key=1"], "no_such_key"),
+])
+def test_bad_arguments_are_named(run_dir, tmp_path, capsys, extra, message):
+    args = ["--checkpoint", str(run_dir), "--out", str(tmp_path / "bad")] + ARGS + extra
+    assert eval_main.main(args) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_missing_or_weights_only_checkpoints_are_explained(tmp_path, capsys):
+    assert eval_main.main(["--checkpoint", str(tmp_path / "nowhere")] + ARGS) == 2
+    assert "does not exist" in capsys.readouterr().err
+    (tmp_path / "ported").mkdir()
+    (tmp_path / "ported" / "port_config.json").write_text("{}")
+    assert eval_main.main(["--checkpoint", str(tmp_path / "ported")] + ARGS) == 2
+    assert "also give --config" in capsys.readouterr().err
+    (tmp_path / "empty").mkdir()
+    assert eval_main.main(["--checkpoint", str(tmp_path / "empty")] + ARGS) == 2
+    assert "holds no checkpoint" in capsys.readouterr().err
