@@ -6,7 +6,7 @@ export HF_HUB_OFFLINE := 1
 export TRANSFORMERS_OFFLINE := 1
 export TF_CPP_MIN_LOG_LEVEL := 2
 
-.PHONY: venv test stats clean
+.PHONY: venv demo test stats clean
 
 $(VENV)/.installed: requirements.lock pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -16,6 +16,10 @@ $(VENV)/.installed: requirements.lock pyproject.toml
 	touch $@
 
 venv: $(VENV)/.installed
+
+# The main job on the embedded default: generated dataset, tiny model, train, evaluate in MJX, success rate.
+demo: venv
+	$(VPY) -m train.demo --workdir runs/demo
 
 # Physics (MJX) tests run in their own process with XLA's optimisations on (see tests/conftest.py).
 SIM_TESTS := $(wildcard tests/test_sim_*.py)
@@ -27,4 +31,4 @@ stats: venv
 	for c in semanticvla semanticvla_lite openvla_oft; do $(VPY) -m bench.model_stats --config configs/$$c.py; done
 
 clean:
-	rm -rf $(VENV) .jax_cache .pytest_cache
+	rm -rf $(VENV) .jax_cache .pytest_cache runs/demo

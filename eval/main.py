@@ -153,6 +153,10 @@ def evaluate_task(policy, suite: str, task_id: int, args, out: pathlib.Path, bar
 
 
 def main(argv: list[str] | None = None) -> int:
+    from svla_jax.sim import cpu_flags
+
+    cpu_flags.apply()  # before JAX starts (a no-op once it has)
+    cpu_flags.quiet_warp()
     args, overrides = parse(sys.argv[1:] if argv is None else argv)
     from eval.policy_loading import PolicyLoadError, load_policy
     from eval.report import append_result, plot_success_rates, read_results, summarize, task_key, write_summary
