@@ -6,7 +6,12 @@
 Each measurement: `jit(lax.scan)` over T control steps of `vmap(env.step)` followed by
 `env.render` (2 cameras), random actions in [-1, 1]; the first call compiles, the second is timed.
 env-steps/s = worlds * T / seconds. Results are appended to --out (JSON) as each one finishes.
-`--physics-only` adds the same rollout without rendering after the rendered ones.
+`--physics-only` adds the same rollout without rendering after the rendered ones; `--no-render`
+measures only that. `--substep split|forward_step` picks Env's physics substep (default split:
+step1 -> ctrl -> step2; forward_step: ctrl -> mjx.step -> mjx.forward); a comma list, e.g.
+`--substep split,forward_step`, measures each world count in each mode back to back.
+
+    python -m bench.sim_speed --worlds 8,32 --steps 2 --no-render --substep split,forward_step
 """
 from __future__ import annotations
 
@@ -17,14 +22,14 @@ import pathlib
 import time
 
 
-def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool) -> dict:
+def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, substep: str = "split") -> dict:
     import jax
     import jax.numpy as jnp
 
     from svla_jax.sim.env import ACTION_DIM, Env
 
     t0 = time.perf_counter()
-    env = Env(scene, num_worlds=num_worlds, image_size=image_size)
+    env = Env(scene, num_worlds=num_worlds, image_size=image_size, substep=substep)
     if render:
         env.renderer()
     build_s = time.perf_counter() - t0
@@ -44,8 +49,9 @@ def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool) -
     t0 = time.perf_counter()
     final, (contacts, constraints, checksums) = jax.block_until_ready(rollout(states, actions))
     seconds = time.perf_counter() - t0
-    return {"worlds": num_worlds, "render": render, "cameras": list(env.cameras) if render else [],
-            "image_size": image_size if render else None, "steps": steps, "seconds": seconds,
+    return {"worlds": num_worlds, "render": render, "substep": env.substep_mode,
+            "cameras": list(env.cameras) if render else [], "image_size": image_size if render else None,
+            "steps": steps, "seconds": seconds,
             "env_steps_per_s": num_worlds * steps / seconds, "ms_per_control_step": 1e3 * seconds / steps,
             "first_call_s": compile_s, "build_s": build_s, "device": str(jax.devices()[0]),
             "peak_contacts_per_world": float(contacts.max()) / num_worlds, "contact_buffer_per_world":
@@ -63,23 +69,28 @@ def main() -> None:
     p.add_argument("--worlds", default="64,512,2048")
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--steps", type=int, default=10)
-    p.add_argument("--physics-only", action="store_true")
+    p.add_argument("--physics-only", action="store_true", help="also measure without rendering")
+    p.add_argument("--no-render", action="store_true", help="measure only without rendering")
+    p.add_argument("--substep", default="split", help="split, forward_step, or a comma list of them")
     p.add_argument("--out", default="sim_speed.json")
     args = p.parse_args()
 
+    from svla_jax.sim.env import SUBSTEP_MODES
     from svla_jax.sim.scene import load_scene, load_scene_dir
 
     scene = load_scene_dir(os.path.expanduser(args.scene_dir)) if args.scene_dir else load_scene(args.suite, args.task)
     results = []
-    plan = [(int(w), True) for w in args.worlds.split(",")]
-    if args.physics_only:
-        plan += [(int(w), False) for w in args.worlds.split(",")]
-    for worlds, render in plan:
+    modes = args.substep.split(",")
+    if not set(modes) <= set(SUBSTEP_MODES):
+        p.error(f"--substep: each of {args.substep!r} must be one of {SUBSTEP_MODES}")
+    renders = ([] if args.no_render else [True]) + ([False] if args.physics_only or args.no_render else [])
+    plan = [(int(w), render, mode) for render in renders for w in args.worlds.split(",") for mode in modes]
+    for worlds, render, mode in plan:
         t0 = time.perf_counter()
         try:
-            r = measure(scene, worlds, args.image_size, args.steps, render)
+            r = measure(scene, worlds, args.image_size, args.steps, render, mode)
         except Exception as e:  # record and go on: a larger batch may not fit
-            r = {"worlds": worlds, "render": render, "error": f"{type(e).__name__}: {e}"[:2000]}
+            r = {"worlds": worlds, "render": render, "substep": mode, "error": f"{type(e).__name__}: {e}"[:2000]}
         r["wall_s"] = time.perf_counter() - t0
         results.append(r)
         pathlib.Path(args.out).write_text(json.dumps({"task": scene.meta["task_name"], "results": results}, indent=1))

@@ -8,9 +8,17 @@ MJX-warp sizes one contact buffer for all worlds.
 One control step (20 Hz) = `substeps` (25) physics steps of 2 ms, as robosuite runs it: the OSC
 goal is set once from the state at the start of the step; every substep recomputes the OSC
 torques and the gripper ramp from the current state, then steps the physics.
+
+Substep (`substep="split"`, the default): the data already holds MuJoCo's step1 (kinematics,
+contacts, constraints, mass matrix, bias forces) at the current qpos/qvel; the controller reads it
+and sets ctrl; step2 (actuation, constraint solve, integration); step1 at the new state. That is
+robosuite's forward -> controller -> mj_step with one constraint pipeline per substep instead of two
+(see split_step.py). `substep="forward_step"` is the older ctrl -> mjx.step -> mjx.forward, and is
+used when the split bridge is unavailable for the installed mujoco.
 """
 from __future__ import annotations
 
+import warnings
 from typing import NamedTuple
 
 import jax
@@ -18,16 +26,20 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from svla_jax.sim import bddl_goal, controller, osc
+from svla_jax.sim import bddl_goal, controller, osc, split_step
 from svla_jax.sim.scene import Scene
 
 ACTION_DIM = 7  # LIBERO: 3 position delta, 3 axis-angle delta (both normalized to [-1, 1]), gripper
+SUBSTEP_MODES = ("split", "forward_step")
 
 
 class State(NamedTuple):
     """One world's (or, with leading axes, a batch's) environment state."""
 
-    data: mjx.Data  # physics, forwarded at the current qpos/qvel
+    # physics: kinematics, contacts, constraints, mass matrix and bias forces at the current
+    # qpos/qvel (after reset: a full forward; after step, in "split" mode, step1, so acceleration-stage
+    # fields such as qacc and efc forces are those of the last substep's solve)
+    data: mjx.Data
     goal_ori: jnp.ndarray  # (3, 3) OSC orientation goal, kept across zero-rotation commands
     finger_action: jnp.ndarray  # (2,) robosuite's ramped normalized finger command
     step: jnp.ndarray  # () int32 control steps since reset
@@ -47,7 +59,8 @@ class Env:
 
     def __init__(self, scene: Scene, num_worlds: int = 1, contacts_per_world: int = 256,
                  constraints_per_world: int = 1024, image_size: int = 256,
-                 cameras: tuple = ("agentview", "robot0_eye_in_hand"), protocol_flip: bool = True):
+                 cameras: tuple = ("agentview", "robot0_eye_in_hand"), protocol_flip: bool = True,
+                 substep: str = "split"):
         self.scene = scene
         self.image_size, self.cameras, self.protocol_flip = int(image_size), tuple(cameras), bool(protocol_flip)
         self._renderer = None  # CameraRenderer, created on first render (builds warp BVHs and textures)
@@ -63,6 +76,15 @@ class Env:
         self._contacts = contacts_per_world * self.num_worlds
         self._constraints = constraints_per_world
         self._forward = lambda d: mjx.forward(self.mx, d)
+        if substep not in SUBSTEP_MODES:
+            raise ValueError(f"substep must be one of {SUBSTEP_MODES}, got {substep!r}")
+        if substep == "split":
+            reason = split_step.unavailable_reason() or split_step.unsupported_reason(scene.mj_model)
+            if reason:
+                warnings.warn(f"{reason}; Env falls back to substep='forward_step' (mjx.step + mjx.forward)",
+                              stacklevel=2)
+                substep = "forward_step"
+        self.substep_mode = substep  # the one in use
         snap = self.meta["osc"]["reset_arm_state"]
         self._reset_arm = {k: jnp.asarray(v, jnp.float32) for k, v in snap.items()}
 
@@ -125,8 +147,12 @@ class Env:
             arm = jax.tree.map(lambda c, x: jnp.where(stale & first, c, x), cached, live)
             ctrl = controller.actuator_command(arm, self.robot, self.osc_params, goal_pos, goal_ori,
                                                fingers, self.mj_model.nu)
-            d = mjx.step(self.mx, d.replace(ctrl=ctrl))
-            return (self._forward(d), fingers), None
+            d = d.replace(ctrl=ctrl)
+            if self.substep_mode == "split":  # d holds step1 at the current state (reset: forward)
+                d = split_step.step1(self.mx, split_step.step2(self.mx, d))
+            else:
+                d = self._forward(mjx.step(self.mx, d))
+            return (d, fingers), None
 
         firsts = jnp.arange(self.substeps) == 0
         (data, fingers), _ = jax.lax.scan(substep, (d0, state.finger_action), firsts)
