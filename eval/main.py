@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import pathlib
 import sys
-import time
 
 SUITE_ORDER = ("spatial", "object", "goal", "10")
 
@@ -44,6 +43,10 @@ def parse(argv: list[str]):
     p.add_argument("--center-crop", choices=("auto", "on", "off"), default="auto",
                    help="OpenVLA's eval centre crop (auto: on when the policy trained with augmentation)")
     p.add_argument("--unnorm-key", help="dataset whose statistics (un)normalise (default: the suite's own)")
+    p.add_argument("--devices", default="1",
+                   help="GPUs to spread each task's trials over, one worker process each (eval/workers.py): "
+                        "a count or all")
+    p.add_argument("--worker", help=argparse.SUPPRESS)  # i/n: run trial slice i of n (set by eval/workers.py)
     p.add_argument("--video-trials", type=int, default=4, help="trials recorded in each task's GIF (0: none)")
     p.add_argument("--sim-cache", help="scene cache directory (default $SVLA_SIM_CACHE or ~/.cache/svla_jax/sim)")
     p.add_argument("--out", help="output directory (default <checkpoint>/eval)")
@@ -87,69 +90,26 @@ class _QueryBar:
             self.bar = None
 
 
-def evaluate_task(policy, suite: str, task_id: int, args, out: pathlib.Path, bar: _QueryBar) -> dict:
-    import jax
-    import jax.numpy as jnp
-    import numpy as np
+def _options(args):
+    from eval.task_eval import EvalOptions
 
-    from eval.policy_io import Prompt, make_act_fn
-    from eval.policy_loading import statistics_for
-    from eval.report import save_task_pictures, task_key
-    from eval.rollout import Protocol, make_rollout
-    from svla_jax.data.tokenization import tokenize_instructions, tokenize_prompts
-    from svla_jax.sim import MAX_STEPS, make_env
+    return EvalOptions(max_steps=args.max_steps, wait_steps=args.wait_steps, exec_steps=args.exec_steps,
+                       image_size=args.image_size, center_crop=args.center_crop, unnorm_key=args.unnorm_key,
+                       video_trials=args.video_trials, sim_cache=args.sim_cache)
 
-    cameras = ("agentview", "robot0_eye_in_hand")[:policy.model_config.num_images]
-    env = make_env(suite, task_id, image_size=args.image_size, cache_dir=args.sim_cache, num_worlds=args.trials,
-                   cameras=cameras)
-    if args.trials > env.num_init_states:
-        raise ValueError(f"--trials {args.trials} exceeds the {env.num_init_states} packaged initial states of "
-                         f"{suite}/{task_id}; use at most {env.num_init_states}")
-    language = env.scene.task.language
-    cfg = policy.config
-    prompt_tokens, prompt_mask = tokenize_prompts(policy.tokenizers.llm, [language], int(cfg.prompt_len),
-                                                  policy.llm_pad_id)
-    text_tokens, text_mask = tokenize_instructions(policy.tokenizers.text, [language], int(cfg.text_len),
-                                                   policy.text_pad_id)
-    prompt = Prompt(prompt_tokens[0], prompt_mask[0], text_tokens[0], text_mask[0])
-    stats_name, stats = statistics_for(policy, args.unnorm_key, suite)
-    augment = bool((cfg.get("data") or {}).get("augment", False))
-    center_crop = {"auto": augment, "on": True, "off": False}[args.center_crop]
-    act = make_act_fn(policy.model, policy.model_config, stats, prompt, center_crop=center_crop)
-    protocol = Protocol(max_steps=args.max_steps or MAX_STEPS[suite],
-                        exec_steps=args.exec_steps or policy.model_config.action_chunk,
-                        wait_steps=args.wait_steps, video_worlds=args.video_trials)
-    if protocol.exec_steps > policy.model_config.action_chunk:
-        raise ValueError(f"--exec-steps {protocol.exec_steps} exceeds the policy's chunk of "
-                         f"{policy.model_config.action_chunk} actions")
-    run = make_rollout(env, act, protocol, progress=bar if bar.enabled else None)
-    indices = jnp.arange(args.trials, dtype=jnp.int32)
-    t0 = time.perf_counter()
-    compiled = run.lower(policy.params, indices).compile()
-    compile_s = time.perf_counter() - t0
-    bar.start(protocol.num_queries, f"{suite}/{task_id}")
-    t0 = time.perf_counter()
-    result = jax.block_until_ready(compiled(policy.params, indices))
-    seconds = time.perf_counter() - t0
-    bar.close()
-    success = np.asarray(result.success)
-    steps = np.asarray(result.success_step)
-    bad = np.asarray(result.bad_action)
-    if bad.any():
-        print(f"warning: the policy gave non-finite actions in trials {np.flatnonzero(bad).tolist()} of "
-              f"{suite}/{task_id} (those steps were not simulated; the trials count as failures)", file=sys.stderr)
-        success = success & ~bad
-    key = task_key(suite, task_id)
-    pictures = save_task_pictures(out, key, np.asarray(result.final_frames), success, np.asarray(result.video))
-    env_steps = args.trials * (protocol.wait_steps + protocol.num_queries * protocol.exec_steps)
-    return {"suite": suite, "task_id": task_id, "task": env.scene.task.name, "language": language,
-            "trials": int(args.trials), "successes": int(success.sum()), "success_rate": float(success.mean()),
-            "success_steps": steps.tolist(), "nonfinite_action_trials": np.flatnonzero(bad).tolist(),
-            "max_steps": protocol.max_steps, "exec_steps": protocol.exec_steps, "wait_steps": protocol.wait_steps,
-            "image_size": args.image_size, "center_crop": center_crop, "statistics": stats_name,
-            "env_steps": int(env_steps), "seconds": seconds, "compile_seconds": compile_s,
-            "env_steps_per_s": env_steps / seconds, "device": str(jax.devices()[0]),
-            "pictures": [p.name for p in pictures]}
+
+def _worker_slice(spec: str, trials: int) -> range:
+    from eval.workers import split_trials
+
+    index, _, count = spec.partition("/")
+    ranges = split_trials(trials, int(count))
+    return ranges[int(index)] if int(index) < len(ranges) else range(0)
+
+
+def _report_line(number: int, total: int, row: dict) -> str:
+    return (f"[{number}/{total}] {row['suite']}/{row['task_id']} {row['task']}: {row['successes']}/{row['trials']} "
+            f"({100 * row['success_rate']:.0f}%), {row['env_steps_per_s']:.0f} env-steps/s, "
+            f"compile {row['compile_seconds']:.0f} s")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -157,42 +117,87 @@ def main(argv: list[str] | None = None) -> int:
 
     cpu_flags.apply()  # before JAX starts (a no-op once it has)
     cpu_flags.quiet_warp()
-    args, overrides = parse(sys.argv[1:] if argv is None else argv)
-    from eval.policy_loading import PolicyLoadError, load_policy
-    from eval.report import append_result, plot_success_rates, read_results, summarize, task_key, write_summary
-    from svla_jax.config_loader import ConfigError
+    argv = sys.argv[1:] if argv is None else list(argv)
+    args, overrides = parse(argv)
+    from eval.report import (append_result, plot_success_rates, read_results, save_task_pictures, summarize,
+                             task_key, write_summary)
+    from eval.workers import device_count, merge_task, run_workers, split_trials
 
     try:
-        suites = _suites(args.suite)
-        plan = [(suite, task) for suite in suites for task in _task_ids(suite, args.tasks)]
+        plan = [(suite, task) for suite in _suites(args.suite) for task in _task_ids(suite, args.tasks)]
         if args.trials < 1:
             raise ValueError(f"--trials must be >= 1, got {args.trials}")
-        policy = load_policy(args.checkpoint, config=args.config, assets=args.assets, overrides=overrides)
-    except (ValueError, ConfigError, PolicyLoadError, FileNotFoundError) as error:
+        if not pathlib.Path(args.checkpoint).exists():
+            raise ValueError(f"checkpoint {pathlib.Path(args.checkpoint).absolute()} does not exist; give a training "
+                             f"workdir, a <workdir>/checkpoints/<step> directory, or a `python -m svla_jax.port` output")
+        workers = 1 if args.worker else len(split_trials(args.trials, device_count(args.devices)))
+    except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     out = pathlib.Path(args.out or pathlib.Path(args.checkpoint) / "eval").absolute()
     out.mkdir(parents=True, exist_ok=True)
     done = read_results(out)
     rows = [done[task_key(s, t)] for s, t in plan if task_key(s, t) in done]
-    if rows:
+    if rows and not args.worker:
         print(f"resuming in {out}: {len(rows)} of {len(plan)} tasks already evaluated", flush=True)
-    bar = _QueryBar(not args.no_progress)
-    for number, (suite, task) in enumerate(plan, 1):
-        if task_key(suite, task) in done:
-            continue
+    todo = [(s, t) for s, t in plan if task_key(s, t) not in done]
+    if todo and workers > 1:
+        passed = [a for a, b in zip(argv, [None] + argv) if a not in ("--out", "--devices")
+                  and b not in ("--out", "--devices") and not a.startswith(("--out=", "--devices="))]
+        code = run_workers(passed, out, workers)
+        if code != 0:
+            print(f"error: a worker failed (exit status {code}); its output is above, prefixed [worker i/n]",
+                  file=sys.stderr)
+            return code
+        for number, (suite, task) in enumerate(todo, len(rows) + 1):
+            row, pictures = merge_task(out, workers, task_key(suite, task))
+            row["pictures"] = [p.name for p in save_task_pictures(
+                out, task_key(suite, task), pictures["final_frames"], pictures["success"],
+                pictures["video"][:, :args.video_trials])]
+            append_result(out, row)
+            rows.append(row)
+            print(_report_line(number, len(plan), row), flush=True)
+        todo = []
+    if todo:
+        from eval.policy_loading import PolicyLoadError, load_policy
+        from eval.task_eval import evaluate_task
+        from svla_jax.config_loader import ConfigError
+
+        trial_ids = _worker_slice(args.worker, args.trials) if args.worker else range(args.trials)
         try:
-            row = evaluate_task(policy, suite, task, args, out, bar)
-        except ValueError as error:
-            bar.close()
+            policy = load_policy(args.checkpoint, config=args.config, assets=args.assets, overrides=overrides)
+        except (ValueError, ConfigError, PolicyLoadError, FileNotFoundError) as error:
             print(f"error: {error}", file=sys.stderr)
             return 2
-        append_result(out, row)
-        rows.append(row)
-        print(f"[{number}/{len(plan)}] {suite}/{task} {row['task']}: {row['successes']}/{row['trials']} "
-              f"({100 * row['success_rate']:.0f}%), {row['env_steps_per_s']:.0f} env-steps/s, "
-              f"compile {row['compile_seconds']:.0f} s", flush=True)
-    meta = {"checkpoint": policy.source, "step": policy.step, "suite": args.suite, "trials_per_task": args.trials}
+        bar = _QueryBar(not args.no_progress)
+        for number, (suite, task) in enumerate(todo, len(rows) + 1):
+            if not trial_ids:
+                break
+            key = task_key(suite, task)
+            try:
+                row, pictures = evaluate_task(policy, suite, task, trial_ids, _options(args),
+                                              progress=bar if bar.enabled else None,
+                                              on_start=lambda n: bar.start(n, f"{suite}/{task}"))
+            except ValueError as error:
+                bar.close()
+                print(f"error: {error}", file=sys.stderr)
+                return 2
+            bar.close()
+            if args.worker:
+                import numpy as np
+
+                np.savez(out / f"{key}.npz", **pictures)  # before the row: a row means its arrays exist
+            else:
+                row["pictures"] = [p.name for p in save_task_pictures(
+                    out, key, pictures["final_frames"], pictures["success"], pictures["video"])]
+            append_result(out, row)
+            rows.append(row)
+            print(_report_line(number, len(plan), row), flush=True)
+    if args.worker:
+        return 0
+    meta = {"checkpoint": rows[0]["checkpoint"] if rows else str(pathlib.Path(args.checkpoint).absolute()),
+            "step": rows[0]["step"] if rows else None, "suite": args.suite, "trials_per_task": args.trials,
+            "workers": workers}
     summary = summarize(rows, meta)
     write_summary(out, summary)
     plot_success_rates(out, rows)

@@ -1,6 +1,8 @@
 """python -m eval.main end to end: a tiny trained checkpoint evaluated in MJX LIBERO worlds (CPU)."""
 import json
 
+import imageio.v3 as iio
+import numpy as np
 import pytest
 
 from eval import main as eval_main
@@ -25,7 +27,7 @@ def run_dir(tmp_path_factory):
 
 
 ARGS = ["--suite", "spatial", "--tasks", "0", "--trials", "2", "--max-steps", "6", "--wait-steps", "2",
-        "--exec-steps", "3", "--image-size", "56", "--video-trials", "1", "--no-progress"]
+        "--exec-steps", "3", "--image-size", "56", "--video-trials", "1", "--no-progress", "--devices", "1"]
 
 
 def test_eval_main_runs_and_resumes(run_dir, tmp_path, capsys):
@@ -46,6 +48,27 @@ def test_eval_main_runs_and_resumes(run_dir, tmp_path, capsys):
     assert len((out / "results.jsonl").read_text().splitlines()) == 1
 
 
+def test_trials_spread_over_worker_processes_merge_into_one_task_result(run_dir, tmp_path):
+    # 3 trials, 2 workers (eval/workers.py: one process per device; here both on the CPU): trials [0, 1] and
+    # [2], merged in trial order. The policy then runs at batch 2 and 1 instead of 3, so its actions differ
+    # by float rounding and a few edge pixels of the final frames move; the episodes are otherwise the same.
+    rows = {}
+    for devices in ("1", "2"):
+        out = tmp_path / f"dev{devices}"
+        args = ["--checkpoint", str(run_dir), "--out", str(out)] + ARGS[:-2] + ["--devices", devices]
+        args[args.index("--trials") + 1] = "3"
+        assert eval_main.main(args) == 0
+        rows[devices] = json.loads((out / "results.jsonl").read_text())
+        rows[devices]["grid"] = iio.imread(out / "spatial_00.png").astype(np.int32)
+    assert rows["2"]["workers"] == 2 and rows["2"]["trial_ids"] == [0, 1, 2] == rows["1"]["trial_ids"]
+    assert (tmp_path / "dev2" / "workers" / "1" / "spatial_00.npz").is_file()
+    assert rows["2"]["trials"] == 3 and rows["2"]["env_steps"] == rows["1"]["env_steps"]
+    assert rows["1"]["success_steps"] == rows["2"]["success_steps"]
+    difference = np.abs(rows["1"]["grid"] - rows["2"]["grid"])
+    assert rows["1"]["grid"].shape == rows["2"]["grid"].shape
+    assert difference.mean() < 0.5 and (difference > 0).mean() < 0.05, (difference.mean(), (difference > 0).mean())
+
+
 @pytest.mark.parametrize("extra,message", [
     (["--suite", "kitchen"], "unknown LIBERO suite 'kitchen'; valid suites"),
     (["--tasks", "11"], "unknown task '11' in LIBERO suite 'spatial'"),
@@ -53,6 +76,7 @@ def test_eval_main_runs_and_resumes(run_dir, tmp_path, capsys):
     (["--unnorm-key", "libero_goal_no_noops"], "is not in the checkpoint's statistics; choose one of ['suite_a']"),
     (["--exec-steps", "9"], "exceeds the policy's chunk of 8"),
     (["--config.model.no_such_key=1"], "no_such_key"),
+    (["--devices", "x"], "--devices 'x': give all or a positive count"),
 ])
 def test_bad_arguments_are_named(run_dir, tmp_path, capsys, extra, message):
     args = ["--checkpoint", str(run_dir), "--out", str(tmp_path / "bad")] + ARGS + extra

@@ -1,0 +1,99 @@
+"""One LIBERO task's trials as one jitted rollout: env, prompt, policy I/O, protocol, numbers out.
+
+    row, arrays = evaluate_task(policy, "spatial", 0, trial_ids=range(50), options=options)
+
+`row` is the task's JSON result line (success rate, steps to success, speed, what was run); `arrays` holds
+what the report pictures are made of (final frames, success, video), so that results computed in
+several processes (eval/workers.py) can be merged before drawing them.
+"""
+from __future__ import annotations
+
+import dataclasses
+import sys
+import time
+from typing import Callable, Sequence
+
+import numpy as np
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalOptions:
+    """The protocol knobs of the CLI (eval/main.py documents each)."""
+
+    max_steps: int | None = None  # None: the suite's protocol limit
+    wait_steps: int = 10
+    exec_steps: int | None = None  # None: the policy's whole chunk
+    image_size: int = 256
+    center_crop: str = "auto"  # auto | on | off
+    unnorm_key: str | None = None
+    video_trials: int = 4
+    sim_cache: str | None = None
+
+
+def evaluate_task(policy, suite: str, task_id: int, trial_ids: Sequence[int], options: EvalOptions,
+                  progress: Callable | None = None, on_start: Callable[[int], None] | None = None):
+    """Runs trials `trial_ids` (LIBERO's packaged initial states of those indices) as parallel worlds.
+
+    progress(query_index) is called after each policy query; on_start(num_queries) once compiled.
+    Returns (row, {'final_frames', 'success', 'video'}).
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from eval.policy_io import Prompt, make_act_fn
+    from eval.policy_loading import statistics_for
+    from eval.rollout import Protocol, make_rollout
+    from svla_jax.data.tokenization import tokenize_instructions, tokenize_prompts
+    from svla_jax.sim import MAX_STEPS, make_env
+
+    trial_ids = np.asarray(list(trial_ids), np.int32)
+    cameras = ("agentview", "robot0_eye_in_hand")[:policy.model_config.num_images]
+    env = make_env(suite, task_id, image_size=options.image_size, cache_dir=options.sim_cache,
+                   num_worlds=len(trial_ids), cameras=cameras)
+    if trial_ids.max() >= env.num_init_states:
+        raise ValueError(f"--trials {trial_ids.max() + 1} exceeds the {env.num_init_states} packaged initial states "
+                         f"of {suite}/{task_id}; use at most {env.num_init_states}")
+    language = env.scene.task.language
+    cfg = policy.config
+    prompt_tokens, prompt_mask = tokenize_prompts(policy.tokenizers.llm, [language], int(cfg.prompt_len),
+                                                  policy.llm_pad_id)
+    text_tokens, text_mask = tokenize_instructions(policy.tokenizers.text, [language], int(cfg.text_len),
+                                                   policy.text_pad_id)
+    prompt = Prompt(prompt_tokens[0], prompt_mask[0], text_tokens[0], text_mask[0])
+    stats_name, stats = statistics_for(policy, options.unnorm_key, suite)
+    augment = bool((cfg.get("data") or {}).get("augment", False))
+    center_crop = {"auto": augment, "on": True, "off": False}[options.center_crop]
+    act = make_act_fn(policy.model, policy.model_config, stats, prompt, center_crop=center_crop)
+    protocol = Protocol(max_steps=options.max_steps or MAX_STEPS[suite],
+                        exec_steps=options.exec_steps or policy.model_config.action_chunk,
+                        wait_steps=options.wait_steps, video_worlds=options.video_trials)
+    if protocol.exec_steps > policy.model_config.action_chunk:
+        raise ValueError(f"--exec-steps {protocol.exec_steps} exceeds the policy's chunk of "
+                         f"{policy.model_config.action_chunk} actions")
+    run = make_rollout(env, act, protocol, progress=progress)
+    indices = jnp.asarray(trial_ids)
+    t0 = time.perf_counter()
+    compiled = run.lower(policy.params, indices).compile()
+    compile_s = time.perf_counter() - t0
+    if on_start is not None:
+        on_start(protocol.num_queries)
+    t0 = time.perf_counter()
+    result = jax.device_get(jax.block_until_ready(compiled(policy.params, indices)))
+    seconds = time.perf_counter() - t0
+    success, bad = np.asarray(result.success), np.asarray(result.bad_action)
+    if bad.any():
+        print(f"warning: the policy gave non-finite actions in trials {trial_ids[bad].tolist()} of "
+              f"{suite}/{task_id} (those steps were not simulated; the trials count as failures)", file=sys.stderr)
+        success = success & ~bad
+    env_steps = len(trial_ids) * (protocol.wait_steps + protocol.num_queries * protocol.exec_steps)
+    row = {"suite": suite, "task_id": task_id, "task": env.scene.task.name, "language": language,
+           "checkpoint": policy.source, "step": policy.step,
+           "trials": len(trial_ids), "successes": int(success.sum()), "success_rate": float(success.mean()),
+           "trial_ids": trial_ids.tolist(), "success_steps": np.asarray(result.success_step).tolist(),
+           "nonfinite_action_trials": trial_ids[bad].tolist(), "max_steps": protocol.max_steps,
+           "exec_steps": protocol.exec_steps, "wait_steps": protocol.wait_steps, "image_size": options.image_size,
+           "center_crop": center_crop, "statistics": stats_name, "env_steps": int(env_steps), "seconds": seconds,
+           "compile_seconds": compile_s, "env_steps_per_s": env_steps / seconds,
+           "devices": [str(jax.devices()[0])]}
+    arrays = {"final_frames": np.asarray(result.final_frames), "success": success, "video": np.asarray(result.video)}
+    return row, arrays
