@@ -87,12 +87,16 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
     init_seconds = time.time() - start
     print(f"[{name}] random bf16 weights in {init_seconds:.1f} s", file=sys.stderr, flush=True)
     action_error = None
-    if int8:  # weight-only int8, with its action error against the bf16 weights it came from
-        from svla_jax.models.lora import merge_lora
-        from svla_jax.models.quantize import quantize_int8
+    # Inference runs with the LoRA adapters merged into the base weights (as OFT deploys): one matmul per
+    # linear layer instead of three, and the PyTorch reference has no adapters either.
+    from svla_jax.models.lora import merge_lora
 
+    if model_config.lora.enabled:
         model = SemanticVLA(model_config.without_lora())
         params = jax.jit(lambda p: merge_lora(p, model_config.lora))(params)
+    if int8:  # weight-only int8, with its action error against the bf16 weights it came from
+        from svla_jax.models.quantize import quantize_int8
+
         quantized = jax.jit(quantize_int8)(params)
         check = example_batch(model_config, 8, prompt_len, config.text_len, key=jax.random.PRNGKey(2))
         apply = jax.jit(lambda p, b: model.apply({"params": p}, b))
@@ -111,7 +115,7 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
                    actions_per_s=round(batch_size * model_config.action_chunk / seconds, 1),
                    llm_seq_len=model_config.seq_len(prompt_len), compile_s=round(compile_seconds, 1),
                    init_s=round(init_seconds, 1), attention_impl=attention_impl or "default",
-                   weights="int8" if int8 else "bf16", int8_action_error_vs_bf16=action_error,
+                   weights="int8" if int8 else "bf16", lora="merged", int8_action_error_vs_bf16=action_error,
                    device=str(jax.devices()[0].device_kind), jax=jax.__version__), out)
 
 
