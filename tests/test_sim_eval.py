@@ -94,3 +94,24 @@ def test_missing_or_weights_only_checkpoints_are_explained(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert eval_main.main(["--checkpoint", str(tmp_path / "empty")] + ARGS) == 2
     assert "holds no checkpoint" in capsys.readouterr().err
+
+
+def test_a_ported_checkpoint_evaluates_like_the_training_checkpoint(run_dir, tmp_path):
+    # svla_jax.port's output format (weights only) + --config + --assets: the same policy, the same episodes
+    import flax.traverse_util as traverse_util
+    import jax
+
+    from eval.policy_loading import load_policy
+    from svla_jax.port.checkpoint import save_ported
+
+    trained = load_policy(run_dir)
+    flat = {"/".join(k): np.asarray(v) for k, v in traverse_util.flatten_dict(jax.device_get(trained.params)).items()}
+    save_ported(tmp_path / "port", flat, {"format": "test", "lora": {"mode": "keep", "rank": 4, "alpha": 8.0}})
+    grids = {}
+    for name, extra in (("trained", ["--checkpoint", str(run_dir)]),
+                        ("ported", ["--checkpoint", str(tmp_path / "port"), "--config", config_path("semanticvla"),
+                                    "--assets", str(run_dir / "assets")])):
+        out = tmp_path / name
+        assert eval_main.main(extra + ["--out", str(out)] + ARGS) == 0
+        grids[name] = iio.imread(out / "spatial_00.png")
+    np.testing.assert_array_equal(grids["trained"], grids["ported"])
