@@ -17,6 +17,8 @@ writes DIR/<which>.json plus DIR/summary.json:
 Figures per measurement: step_ms (median of --steps timed steps after warm-up), samples_per_s,
 peak_memory_gib (device allocator peak), and for JAX: xla_tflops_per_step (XLA's cost analysis of
 the compiled step), mfu (= those FLOPs / step time / the chip's dense bf16 peak), compile_s.
+`--devices N --fsdp F` runs the JAX step over an (N / F, F) (data, fsdp) mesh with --batch per device
+(bench/train_scaling.py sweeps it for issue 8); XLA cost analysis then counts FLOPs per device.
 No tensorflow or ml_collections imports: the model config is built here (same values as
 configs/common.py's semanticvla()).
 """
@@ -79,7 +81,10 @@ def _time_steps(run_step, steps: int, sync) -> list[float]:
     return times
 
 
-def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool) -> dict:
+def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, devices: int = 1,
+              fsdp: int = 1) -> dict:
+    """batch_size is per device: the global batch is batch_size * devices, over a (devices / fsdp, fsdp)
+    ('data', 'fsdp') mesh of the first `devices` devices."""
     import jax
     import jax.numpy as jnp
 
@@ -94,7 +99,10 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool) 
     cfg = model_config(tiny, remat)
     opt, schedule = optim.make_optimizer(train_config()), optim.learning_rate_schedule(train_config())
     key = jax.random.PRNGKey(0)
-    mesh = sharding.make_mesh({"data": 1, "fsdp": 1})
+    if devices > len(jax.devices()) or devices % fsdp:
+        raise ValueError(f"--devices {devices} --fsdp {fsdp}: need fsdp | devices <= {len(jax.devices())} devices")
+    mesh = sharding.make_mesh({"data": devices // fsdp, "fsdp": fsdp}, jax.devices()[:devices])
+    per_device_batch, batch_size = batch_size, batch_size * devices
     prompt_len, text_len = (TINY_PROMPT_LEN, TINY_TEXT_LEN) if tiny else (PROMPT_LEN, TEXT_LEN)
     seq_len = cfg.seq_len(prompt_len)
     if which == "jax":
@@ -134,6 +142,9 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool) 
     jax.block_until_ready(state)
     init_s = time.perf_counter() - t0
     step = jit_train_step(step_fn, mesh, shardings)
+    from train.step import batch_sharding
+
+    batch = jax.device_put(batch, batch_sharding(mesh))  # placed once, as the data pipeline delivers it
     t0 = time.perf_counter()
     compiled = step.lower(abstract_state, batch, key).compile()
     compile_s = time.perf_counter() - t0
@@ -151,18 +162,21 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool) 
     times = _time_steps(run, steps, lambda: jax.block_until_ready(holder["metrics"]))
     step_s = statistics.median(times)
     device = jax.devices()[0]
-    stats = device.memory_stats() or {}
+    peaks = [(d.memory_stats() or {}).get("peak_bytes_in_use", 0) for d in mesh.devices.flat]
     peak = peak_flops(device.device_kind)
+    # cost_analysis counts the whole SPMD program per device: FLOPs per device per step
     n_trainable = sum(x.size for x in jax.tree.leaves(abstract_state.trainable))
     n_total = n_trainable + sum(x.size for x in jax.tree.leaves(abstract_state.frozen))
     return dict(
-        which=which, device=device.device_kind, jax=jax.__version__, batch=batch_size, llm_seq_len=seq_len,
+        which=which, device=device.device_kind, jax=jax.__version__, batch=batch_size,
+        batch_per_device=per_device_batch, devices=devices, mesh=dict(data=devices // fsdp, fsdp=fsdp),
+        llm_seq_len=seq_len,
         remat=remat, params_total=int(n_total), params_trainable=int(n_trainable),
         step_ms=round(1e3 * step_s, 2), step_ms_all=[round(1e3 * t, 2) for t in times],
         samples_per_s=round(batch_size / step_s, 2), compile_s=round(compile_s, 1), init_s=round(init_s, 1),
         xla_tflops_per_step=round(flops / 1e12, 3),
         mfu=round(flops / step_s / peak, 4) if peak and flops else None,
-        peak_memory_gib=round(stats.get("peak_bytes_in_use", 0) / 2**30, 2),
+        peak_memory_gib=round(max(peaks) / 2**30, 2), peak_memory_gib_per_device=[round(b / 2**30, 2) for b in peaks],
         loss=float(holder["metrics"]["loss"]),
     )
 
@@ -232,6 +246,8 @@ def main(argv=None) -> int:
     parser.add_argument("--which", default="jax,jax_llm,torch", help="comma-separated: jax, jax_llm, torch")
     parser.add_argument("--tiny", action="store_true", help="tiny shapes (CPU check of the script)")
     parser.add_argument("--remat", action="store_true", help="rematerialise each LLM layer")
+    parser.add_argument("--devices", type=int, default=1, help="JAX: devices in the mesh (--batch is per device)")
+    parser.add_argument("--fsdp", type=int, default=1, help="JAX: size of the mesh's fsdp axis")
     parser.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one measurement in this process
     parser.add_argument("--timeout", type=int, default=400, help="seconds per measurement")
     args = parser.parse_args(argv)
@@ -241,7 +257,7 @@ def main(argv=None) -> int:
         if args.one == "torch":
             result = bench_torch(args.batch, args.steps, args.tiny)
         else:
-            result = bench_jax(args.one, args.batch, args.steps, args.tiny, args.remat)
+            result = bench_jax(args.one, args.batch, args.steps, args.tiny, args.remat, args.devices, args.fsdp)
         (out / f"{args.one}.json").write_text(json.dumps(result, indent=1))
         print(json.dumps(result), flush=True)
         return 0
@@ -249,7 +265,7 @@ def main(argv=None) -> int:
     for which in args.which.split(","):
         command = [sys.executable, "-m", "bench.train_step", "--one", which, "--out", str(out), "--batch",
                    str(args.batch), "--steps", str(args.steps)] + (["--tiny"] if args.tiny else []) \
-            + (["--remat"] if args.remat else [])
+            + (["--remat"] if args.remat else []) + ["--devices", str(args.devices), "--fsdp", str(args.fsdp)]
         started = time.time()
         try:
             proc = subprocess.run(command, capture_output=True, text=True, timeout=args.timeout, env=dict(os.environ))
