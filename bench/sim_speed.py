@@ -12,24 +12,42 @@ step1 -> ctrl -> step2; forward_step: ctrl -> mjx.step -> mjx.forward); a comma 
 `--substep split,forward_step`, measures each world count in each mode back to back.
 
     python -m bench.sim_speed --worlds 8,32 --steps 2 --no-render --substep split,forward_step
+
+Solver: `--solver default|fast|safe` (Env's SOLVER_PRESETS; default = the scene's own opt: Newton,
+100 iterations, ls_iterations 50, tolerance 1e-8; fast = 10 iterations, safe = 20) and
+`--iterations`, `--ls-iterations`, `--tolerance` overriding the preset; all four take comma lists,
+and every combination is measured for each world count and substep mode. Each result records the
+settings in use (`solver`) and MJX-warp's solver iteration count in the last substep of every
+control step (`solver_niter_max` / `_mean` over worlds and steps, `solver_niter_at_cap`: the share at
+the cap); random actions drive it harder than bench/sim_fidelity's scripted motion. The GPU run of
+the presets (docs/SIM.md, "Solver settings"):
+
+    python -m bench.sim_speed --worlds 2048 --image-size 128 --steps 10 --physics-only --solver default,fast,safe
+
+On CPU, physics only, as in docs/SIM.md's solver sweep:
+
+    XLA_FLAGS=--xla_cpu_use_fusion_emitters=false python -m bench.sim_speed --worlds 32 --steps 6 \
+        --no-render --iterations 100,20,10,5,2
 """
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import os
 import pathlib
 import time
 
 
-def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, substep: str = "split") -> dict:
+def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, substep: str = "split",
+            solver: dict | None = None) -> dict:
     import jax
     import jax.numpy as jnp
 
     from svla_jax.sim.env import ACTION_DIM, Env
 
     t0 = time.perf_counter()
-    env = Env(scene, num_worlds=num_worlds, image_size=image_size, substep=substep)
+    env = Env(scene, num_worlds=num_worlds, image_size=image_size, substep=substep, **(solver or {}))
     if render:
         env.renderer()
     build_s = time.perf_counter() - t0
@@ -40,16 +58,19 @@ def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, s
         state = jax.vmap(env.step)(state, action)
         checksum = env.render(state)[:, :, ::16, ::16].astype(jnp.float32).mean() if render else 0.0
         # contact / constraint buffer use (MJX-warp: one contact buffer shared by all worlds)
-        return state, (jnp.max(state.data._impl.nacon), jnp.max(state.data._impl.nefc), checksum)
+        return state, (jnp.max(state.data._impl.nacon), jnp.max(state.data._impl.nefc), checksum,
+                       state.data._impl.solver_niter)
 
     rollout = jax.jit(lambda s, a: jax.lax.scan(body, s, a))
     t0 = time.perf_counter()
     jax.block_until_ready(rollout(states, actions))
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    final, (contacts, constraints, checksums) = jax.block_until_ready(rollout(states, actions))
+    final, (contacts, constraints, checksums, niter) = jax.block_until_ready(rollout(states, actions))
     seconds = time.perf_counter() - t0
-    return {"worlds": num_worlds, "render": render, "substep": env.substep_mode,
+    return {"worlds": num_worlds, "render": render, "substep": env.substep_mode, "solver": env.solver,
+            "solver_niter_max": int(niter.max()), "solver_niter_mean": float(niter.mean()),
+            "solver_niter_at_cap": float((niter >= env.solver["iterations"]).mean()),
             "cameras": list(env.cameras) if render else [], "image_size": image_size if render else None,
             "steps": steps, "seconds": seconds,
             "env_steps_per_s": num_worlds * steps / seconds, "ms_per_control_step": 1e3 * seconds / steps,
@@ -72,10 +93,14 @@ def main() -> None:
     p.add_argument("--physics-only", action="store_true", help="also measure without rendering")
     p.add_argument("--no-render", action="store_true", help="measure only without rendering")
     p.add_argument("--substep", default="split", help="split, forward_step, or a comma list of them")
+    p.add_argument("--solver", default="default", help="Env solver preset(s), comma list (SOLVER_PRESETS)")
+    p.add_argument("--iterations", default=None, help="solver iteration cap(s), comma list")
+    p.add_argument("--ls-iterations", default=None, help="line-search iteration cap(s), comma list")
+    p.add_argument("--tolerance", default=None, help="solver tolerance(s), comma list")
     p.add_argument("--out", default="sim_speed.json")
     args = p.parse_args()
 
-    from svla_jax.sim.env import SUBSTEP_MODES
+    from svla_jax.sim.env import SOLVER_PRESETS, SUBSTEP_MODES
     from svla_jax.sim.scene import load_scene, load_scene_dir
 
     scene = load_scene_dir(os.path.expanduser(args.scene_dir)) if args.scene_dir else load_scene(args.suite, args.task)
@@ -83,14 +108,24 @@ def main() -> None:
     modes = args.substep.split(",")
     if not set(modes) <= set(SUBSTEP_MODES):
         p.error(f"--substep: each of {args.substep!r} must be one of {SUBSTEP_MODES}")
+    presets = args.solver.split(",")
+    if not set(presets) <= set(SOLVER_PRESETS):
+        p.error(f"--solver: each of {args.solver!r} must be one of {tuple(SOLVER_PRESETS)}")
+    lists = [[int(v) for v in args.iterations.split(",")] if args.iterations else [None],
+             [int(v) for v in args.ls_iterations.split(",")] if args.ls_iterations else [None],
+             [float(v) for v in args.tolerance.split(",")] if args.tolerance else [None]]
+    solvers = [{"solver": preset, "solver_iterations": it, "ls_iterations": ls, "tolerance": tol}
+               for preset in presets for it, ls, tol in itertools.product(*lists)]
     renders = ([] if args.no_render else [True]) + ([False] if args.physics_only or args.no_render else [])
-    plan = [(int(w), render, mode) for render in renders for w in args.worlds.split(",") for mode in modes]
-    for worlds, render, mode in plan:
+    plan = [(int(w), render, mode, solver) for render in renders for w in args.worlds.split(",")
+            for mode in modes for solver in solvers]
+    for worlds, render, mode, solver in plan:
         t0 = time.perf_counter()
         try:
-            r = measure(scene, worlds, args.image_size, args.steps, render, mode)
+            r = measure(scene, worlds, args.image_size, args.steps, render, mode, solver)
         except Exception as e:  # record and go on: a larger batch may not fit
-            r = {"worlds": worlds, "render": render, "substep": mode, "error": f"{type(e).__name__}: {e}"[:2000]}
+            r = {"worlds": worlds, "render": render, "substep": mode, "solver_kwargs": solver,
+                 "error": f"{type(e).__name__}: {e}"[:2000]}
         r["wall_s"] = time.perf_counter() - t0
         results.append(r)
         pathlib.Path(args.out).write_text(json.dumps({"task": scene.meta["task_name"], "results": results}, indent=1))

@@ -15,14 +15,22 @@ and sets ctrl; step2 (actuation, constraint solve, integration); step1 at the ne
 robosuite's forward -> controller -> mj_step with one constraint pipeline per substep instead of two
 (see split_step.py). `substep="forward_step"` is the older ctrl -> mjx.step -> mjx.forward, and is
 used when the split bridge is unavailable for the installed mujoco.
+
+Solver: by default the scene's own `mj_model.opt` (LIBERO: Newton, elliptic cones, 100 iterations,
+ls_iterations 50, tolerance 1e-8). `Env(..., solver="fast")` or `"safe"` (SOLVER_PRESETS) or the keyword
+overrides `solver_iterations`, `ls_iterations`, `tolerance` apply to a copy of the MjModel before
+`mjx.put_model`; the values in use are in `env.solver`. docs/SIM.md has the fidelity sweep behind
+the preset.
 """
 from __future__ import annotations
 
+import copy
 import warnings
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 from mujoco import mjx
 
@@ -31,6 +39,50 @@ from svla_jax.sim.scene import Scene
 
 ACTION_DIM = 7  # LIBERO: 3 position delta, 3 axis-angle delta (both normalized to [-1, 1]), gripper
 SUBSTEP_MODES = ("split", "forward_step")
+# Named solver settings for Env(solver=...): overrides of the scene's mj_model.opt. "default" keeps
+# the scene's values (LIBERO: 100 iterations, ls_iterations 50, tolerance 1e-8). "fast" is the
+# cheapest iteration cap of the docs/SIM.md sweep whose 100-step scripted fidelity against robosuite
+# stayed within a fifth of the limits (5 mm eef, 1 cm objects) on task 0 of all four suites (worst:
+# LIBERO-10, 6.5 um eef / 0.95 mm objects; 5 iterations gave 2.1 mm on LIBERO-Object).
+# "safe" (20) matched the default to the printed digits wherever it was run (spatial, LIBERO-10, whose
+# scripted run needs up to 16 iterations).
+SOLVER_PRESETS = {
+    "default": {},
+    "fast": {"iterations": 10},
+    "safe": {"iterations": 20},
+}
+
+
+def solver_model(mj_model, solver: str = "default", *, solver_iterations: int | None = None,
+                 ls_iterations: int | None = None, tolerance: float | None = None):
+    """(model, settings): `mj_model`, or a copy of it with the preset / overrides applied to its opt.
+
+    Explicit keyword values win over the preset's; None keeps the preset's or the scene's value.
+    `settings` holds the values in use plus the preset's name. The given model is never modified.
+    """
+    if solver not in SOLVER_PRESETS:
+        raise ValueError(f"solver must be one of {tuple(SOLVER_PRESETS)}, got {solver!r}")
+    wanted = dict(SOLVER_PRESETS[solver])
+    for key, value in (("iterations", solver_iterations), ("ls_iterations", ls_iterations),
+                       ("tolerance", tolerance)):
+        if value is not None:
+            wanted[key] = value
+    for key in ("iterations", "ls_iterations"):
+        if key in wanted and (int(wanted[key]) != wanted[key] or wanted[key] < 1):
+            raise ValueError(f"{key} must be a positive integer, got {wanted[key]!r}")
+    if "tolerance" in wanted and not float(wanted["tolerance"]) >= 0.0:
+        raise ValueError(f"tolerance must be >= 0, got {wanted['tolerance']!r}")
+    changed = {k: v for k, v in wanted.items() if getattr(mj_model.opt, k) != v}
+    if changed:
+        mj_model = copy.copy(mj_model)  # the scene's model (cached by load_scene's caller) stays as it is
+        for key, value in changed.items():
+            setattr(mj_model.opt, key, float(value) if key == "tolerance" else int(value))
+    opt = mj_model.opt
+    settings = {"preset": solver, "iterations": int(opt.iterations), "ls_iterations": int(opt.ls_iterations),
+                "tolerance": float(opt.tolerance), "solver": mujoco.mjtSolver(opt.solver).name[len("mjSOL_"):],
+                "cone": mujoco.mjtCone(opt.cone).name[len("mjCONE_"):],
+                "overridden": sorted(changed)}
+    return mj_model, settings
 
 
 class State(NamedTuple):
@@ -60,14 +112,17 @@ class Env:
     def __init__(self, scene: Scene, num_worlds: int = 1, contacts_per_world: int = 256,
                  constraints_per_world: int = 1024, image_size: int = 256,
                  cameras: tuple = ("agentview", "robot0_eye_in_hand"), protocol_flip: bool = True,
-                 substep: str = "split"):
+                 substep: str = "split", solver: str = "default", solver_iterations: int | None = None,
+                 ls_iterations: int | None = None, tolerance: float | None = None):
         self.scene = scene
         self.image_size, self.cameras, self.protocol_flip = int(image_size), tuple(cameras), bool(protocol_flip)
         self._renderer = None  # CameraRenderer, created on first render (builds warp BVHs and textures)
         self.meta = scene.meta
         self.num_worlds = int(num_worlds)
-        self.mj_model = scene.mj_model
-        self.mx = mjx.put_model(scene.mj_model, impl="warp")
+        # the scene's MjModel, or a copy with the solver preset / overrides (see solver_model)
+        self.mj_model, self.solver = solver_model(scene.mj_model, solver, solver_iterations=solver_iterations,
+                                                  ls_iterations=ls_iterations, tolerance=tolerance)
+        self.mx = mjx.put_model(self.mj_model, impl="warp")
         self.substeps = int(self.meta["substeps"])
         self.robot = controller.indices_from_meta(self.meta, scene.mj_model)
         self.osc_params = osc.params_from_meta(self.meta["osc"])

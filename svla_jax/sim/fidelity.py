@@ -27,11 +27,12 @@ def scripted_actions(n_steps: int) -> np.ndarray:
     return a
 
 
-def compare_with_robosuite(env, n_steps: int, init_index: int = 0) -> dict:
-    """Roll out `scripted_actions(n_steps)` from init state `init_index` in `env` and in robosuite.
+def reference_rollout(env, n_steps: int, init_index: int = 0) -> dict:
+    """robosuite (C MuJoCo, the scene's own solver settings) on `scripted_actions(n_steps)` from init
+    state `init_index` of `env`'s task: per-step eef site and object body positions, final success.
 
-    Returns max end-effector and object position errors (m) over all steps, per-object final errors,
-    both success values at the end, and wall times.
+    Independent of `env`'s solver settings, so one reference serves several envs of the same task
+    (`compare_with_robosuite(..., reference=...)`).
     """
     actions = scripted_actions(n_steps)
     ref = make_reference_env(env.scene.task)
@@ -51,24 +52,45 @@ def compare_with_robosuite(env, n_steps: int, init_index: int = 0) -> dict:
         assert robot.controller.eef_name == env.mj_model.site(site).name
     finally:
         ref.close()
+    return {"task": env.scene.task.name, "steps": n_steps, "init_index": init_index, "eef": np.array(ref_eef),
+            "objects": np.array(ref_obj), "success": ref_success, "seconds": ref_seconds}
 
+
+def compare_with_robosuite(env, n_steps: int, init_index: int = 0, reference: dict | None = None) -> dict:
+    """Roll out `scripted_actions(n_steps)` from init state `init_index` in `env` and in robosuite.
+
+    Returns max end-effector and object position errors (m) over all steps, per-object final errors,
+    both success values at the end, wall times, `env.solver` (the MJX solver settings in use) and the
+    MJX solver's iteration count (`solver_niter`: max and mean over the control steps of the count in
+    each step's last substep). `reference`: a `reference_rollout` of the same task, steps and init
+    state, to skip re-running robosuite.
+    """
+    if reference is None:
+        reference = reference_rollout(env, n_steps, init_index)
+    elif (reference["task"], reference["steps"], reference["init_index"]) != (env.scene.task.name, n_steps, init_index):
+        raise ValueError(f"reference is for {reference['task']} ({reference['steps']} steps from init state "
+                         f"{reference['init_index']}), not {env.scene.task.name} ({n_steps} from {init_index})")
+    actions = scripted_actions(n_steps)
+    site, bodies = env.robot.eef_site, env.meta["object_body_ids"]
     step = jax.jit(env.step)
     state = jax.jit(env.reset)(init_index)
-    eef, obj = [], []
+    eef, obj, niter = [], [], []
     t0 = time.perf_counter()
     for a in actions:
         state = step(state, a.astype(np.float32))
         eef.append(np.asarray(state.data.site_xpos[site]))
         obj.append(np.asarray(state.data.xpos)[list(bodies.values())])
+        niter.append(int(np.max(np.asarray(state.data._impl.solver_niter))))
     ours_seconds = time.perf_counter() - t0
-    eef_err = np.linalg.norm(np.array(eef) - np.array(ref_eef), axis=-1)
-    obj_err = np.linalg.norm(np.array(obj) - np.array(ref_obj), axis=-1)  # (steps, objects)
+    eef_err = np.linalg.norm(np.array(eef) - reference["eef"], axis=-1)
+    obj_err = np.linalg.norm(np.array(obj) - reference["objects"], axis=-1)  # (steps, objects)
     return {
         "task": env.scene.task.name, "suite": env.scene.task.suite, "steps": n_steps,
         "max_eef_error_m": float(eef_err.max()), "final_eef_error_m": float(eef_err[-1]),
         "max_object_error_m": float(obj_err.max()),
         "final_object_errors_m": {n: float(e) for n, e in zip(bodies, obj_err[-1])},
-        "eef_travel_m": float(np.linalg.norm(np.array(ref_eef)[-1] - np.array(ref_eef)[0])),
-        "success_ours": bool(np.asarray(env.success(state))), "success_robosuite": ref_success,
-        "robosuite_seconds": ref_seconds, "ours_seconds_incl_compile": ours_seconds,
+        "eef_travel_m": float(np.linalg.norm(reference["eef"][-1] - reference["eef"][0])),
+        "success_ours": bool(np.asarray(env.success(state))), "success_robosuite": reference["success"],
+        "solver": dict(env.solver), "solver_niter_max": int(max(niter)), "solver_niter_mean": float(np.mean(niter)),
+        "robosuite_seconds": reference["seconds"], "ours_seconds_incl_compile": ours_seconds,
     }

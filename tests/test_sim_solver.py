@@ -1,0 +1,55 @@
+"""Env solver presets / overrides: they reach the MJX model, leave the scene alone, and the "fast"
+preset still matches LIBERO's robosuite env (C MuJoCo, the scene's own solver) on a short rollout."""
+import numpy as np
+import pytest
+
+from svla_jax.sim import make_env
+from svla_jax.sim.env import SOLVER_PRESETS, Env, solver_model
+from svla_jax.sim.fidelity import compare_with_robosuite
+
+
+@pytest.fixture(scope="module")
+def fast_env():
+    return make_env("spatial", 0, solver="fast")
+
+
+def test_fast_preset_changes_the_model_not_the_scene(fast_env):
+    scene_opt = fast_env.scene.mj_model.opt
+    preset = SOLVER_PRESETS["fast"]
+    assert preset["iterations"] < scene_opt.iterations  # the preset is a real change for LIBERO scenes
+    assert fast_env.mj_model is not fast_env.scene.mj_model
+    for key, value in preset.items():
+        assert getattr(fast_env.mj_model.opt, key) == value
+        assert float(np.asarray(getattr(fast_env.mx.opt, key))) == pytest.approx(value)  # what MJX-warp runs with
+        assert fast_env.solver[key] == value
+    assert scene_opt.iterations == 100  # the cached scene keeps LIBERO's settings
+    assert fast_env.solver["preset"] == "fast" and "iterations" in fast_env.solver["overridden"]
+
+
+def test_default_keeps_the_scene_model(fast_env):
+    scene = fast_env.scene
+    model, settings = solver_model(scene.mj_model)
+    assert model is scene.mj_model and settings["overridden"] == []
+    assert settings["iterations"] == scene.mj_model.opt.iterations
+
+
+def test_keyword_overrides_win_over_the_preset(fast_env):
+    model, settings = solver_model(fast_env.scene.mj_model, "fast", solver_iterations=3, tolerance=1e-6)
+    assert model.opt.iterations == 3 and model.opt.tolerance == 1e-6 and settings["iterations"] == 3
+    assert fast_env.scene.mj_model.opt.iterations == 100
+    with pytest.raises(ValueError, match="solver must be one of"):
+        Env(fast_env.scene, solver="fastest")
+    with pytest.raises(ValueError, match="iterations must be a positive integer"):
+        solver_model(fast_env.scene.mj_model, solver_iterations=0)
+
+
+def test_fast_preset_matches_robosuite(fast_env):
+    # as tests/test_sim_env.py's default-solver check, same tolerances
+    report = compare_with_robosuite(fast_env, n_steps=12)
+    assert report["solver"]["iterations"] == SOLVER_PRESETS["fast"]["iterations"]
+    assert report["eef_travel_m"] > 0.01
+    assert report["max_eef_error_m"] < 5e-4
+    assert report["max_object_error_m"] < 1e-3
+    assert report["success_ours"] == report["success_robosuite"]
+    assert 1 <= report["solver_niter_max"] <= SOLVER_PRESETS["fast"]["iterations"]
+    assert np.isfinite(report["max_eef_error_m"])
