@@ -31,7 +31,7 @@ case "$part" in
   sim)
     export MUJOCO_GL=egl
     timeout 560 python -m bench.sim_speed --scene-dir .gpu_scene/00 --worlds 64,512,2048 --image-size 128 \
-      --steps 10 --substep split,forward_step --physics-only --out "$OUT/sim_speed.json" > "$OUT/sim_speed.log" 2>&1
+      --steps 10 --substep split,forward_step --solver default,fast --physics-only --out "$OUT/sim_speed.json" > "$OUT/sim_speed.log" 2>&1
     echo "sim_speed exit $?" >> "$OUT/status.txt"
     ;;
   *) echo "usage: bash bench/gpu_run.sh {model|sim}" >&2; exit 2 ;;
