@@ -26,46 +26,50 @@ def run_dir(tmp_path_factory):
     return root / "run"
 
 
-ARGS = ["--suite", "spatial", "--tasks", "0", "--trials", "2", "--max-steps", "6", "--wait-steps", "2",
+ARGS = ["--suite", "spatial", "--tasks", "0", "--trials", "3", "--max-steps", "6", "--wait-steps", "2",
         "--exec-steps", "3", "--image-size", "56", "--video-trials", "1", "--no-progress", "--devices", "1"]
 
 
-def test_eval_main_runs_and_resumes(run_dir, tmp_path, capsys):
-    out = tmp_path / "eval"
+@pytest.fixture(scope="module")
+def single_eval(run_dir, tmp_path_factory):
+    """One evaluation of the training checkpoint (3 trials, one process): what the other runs compare with."""
+    out = tmp_path_factory.mktemp("single") / "eval"
     assert eval_main.main(["--checkpoint", str(run_dir), "--out", str(out)] + ARGS) == 0
-    printed = capsys.readouterr().out
-    assert "success rate" in printed and "spatial/0" in printed
+    return out
+
+
+def test_eval_main_runs_and_resumes(run_dir, single_eval, capsys):
+    out = single_eval
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["trials"] == 2 and summary["step"] == 2 and 0.0 <= summary["success_rate"] <= 1.0
+    assert summary["trials"] == 3 and summary["step"] == 2 and 0.0 <= summary["success_rate"] <= 1.0
     row = json.loads((out / "results.jsonl").read_text().splitlines()[0])
-    assert row["env_steps"] == 2 * (2 + 2 * 3) and row["statistics"] == "suite_a" and row["center_crop"] is True
-    assert len(row["success_steps"]) == 2 and not row["nonfinite_action_trials"]
+    assert row["env_steps"] == 3 * (2 + 2 * 3) and row["statistics"] == "suite_a" and row["center_crop"] is True
+    assert len(row["success_steps"]) == 3 and not row["nonfinite_action_trials"] and row["trial_ids"] == [0, 1, 2]
     for name in ("success_rates.png", "spatial_00.png", "spatial_00.gif"):
         assert (out / name).stat().st_size > 100, name
     # a rerun in the same --out finds the task done and only rewrites the summary
     assert eval_main.main(["--checkpoint", str(run_dir), "--out", str(out)] + ARGS) == 0
-    assert "1 of 1 tasks already evaluated" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "1 of 1 tasks already evaluated" in printed and "success rate" in printed
     assert len((out / "results.jsonl").read_text().splitlines()) == 1
 
 
-def test_trials_spread_over_worker_processes_merge_into_one_task_result(run_dir, tmp_path):
+def test_trials_spread_over_worker_processes_merge_into_one_task_result(run_dir, single_eval, tmp_path):
     # 3 trials, 2 workers (eval/workers.py: one process per device; here both on the CPU): trials [0, 1] and
     # [2], merged in trial order. The policy then runs at batch 2 and 1 instead of 3, so its actions differ
     # by float rounding and a few edge pixels of the final frames move; the episodes are otherwise the same.
-    rows = {}
-    for devices in ("1", "2"):
-        out = tmp_path / f"dev{devices}"
-        args = ["--checkpoint", str(run_dir), "--out", str(out)] + ARGS[:-2] + ["--devices", devices]
-        args[args.index("--trials") + 1] = "3"
-        assert eval_main.main(args) == 0
-        rows[devices] = json.loads((out / "results.jsonl").read_text())
-        rows[devices]["grid"] = iio.imread(out / "spatial_00.png").astype(np.int32)
+    out = tmp_path / "dev2"
+    assert eval_main.main(["--checkpoint", str(run_dir), "--out", str(out)] + ARGS[:-2] + ["--devices", "2"]) == 0
+    rows = {"1": json.loads((single_eval / "results.jsonl").read_text()),
+            "2": json.loads((out / "results.jsonl").read_text())}
+    grids = {"1": iio.imread(single_eval / "spatial_00.png").astype(np.int32),
+             "2": iio.imread(out / "spatial_00.png").astype(np.int32)}
     assert rows["2"]["workers"] == 2 and rows["2"]["trial_ids"] == [0, 1, 2] == rows["1"]["trial_ids"]
-    assert (tmp_path / "dev2" / "workers" / "1" / "spatial_00.npz").is_file()
+    assert (out / "workers" / "1" / "spatial_00.npz").is_file()
     assert rows["2"]["trials"] == 3 and rows["2"]["env_steps"] == rows["1"]["env_steps"]
     assert rows["1"]["success_steps"] == rows["2"]["success_steps"]
-    difference = np.abs(rows["1"]["grid"] - rows["2"]["grid"])
-    assert rows["1"]["grid"].shape == rows["2"]["grid"].shape
+    assert grids["1"].shape == grids["2"].shape
+    difference = np.abs(grids["1"] - grids["2"])
     assert difference.mean() < 0.5 and (difference > 0).mean() < 0.05, (difference.mean(), (difference > 0).mean())
 
 
@@ -96,7 +100,7 @@ def test_missing_or_weights_only_checkpoints_are_explained(tmp_path, capsys):
     assert "holds no checkpoint" in capsys.readouterr().err
 
 
-def test_a_ported_checkpoint_evaluates_like_the_training_checkpoint(run_dir, tmp_path):
+def test_a_ported_checkpoint_evaluates_like_the_training_checkpoint(run_dir, single_eval, tmp_path):
     # svla_jax.port's output format (weights only) + --config + --assets: the same policy, the same episodes
     import flax.traverse_util as traverse_util
     import jax
@@ -107,11 +111,7 @@ def test_a_ported_checkpoint_evaluates_like_the_training_checkpoint(run_dir, tmp
     trained = load_policy(run_dir)
     flat = {"/".join(k): np.asarray(v) for k, v in traverse_util.flatten_dict(jax.device_get(trained.params)).items()}
     save_ported(tmp_path / "port", flat, {"format": "test", "lora": {"mode": "keep", "rank": 4, "alpha": 8.0}})
-    grids = {}
-    for name, extra in (("trained", ["--checkpoint", str(run_dir)]),
-                        ("ported", ["--checkpoint", str(tmp_path / "port"), "--config", config_path("semanticvla"),
-                                    "--assets", str(run_dir / "assets")])):
-        out = tmp_path / name
-        assert eval_main.main(extra + ["--out", str(out)] + ARGS) == 0
-        grids[name] = iio.imread(out / "spatial_00.png")
-    np.testing.assert_array_equal(grids["trained"], grids["ported"])
+    out = tmp_path / "ported"
+    assert eval_main.main(["--checkpoint", str(tmp_path / "port"), "--config", config_path("semanticvla"),
+                           "--assets", str(run_dir / "assets"), "--out", str(out)] + ARGS) == 0
+    np.testing.assert_array_equal(iio.imread(single_eval / "spatial_00.png"), iio.imread(out / "spatial_00.png"))
