@@ -59,9 +59,17 @@ def _restore_params(directory: pathlib.Path) -> dict:
     """An Orbax PyTree of arrays restored onto the default device in its stored dtypes."""
     import orbax.checkpoint as ocp
 
+    from absl import logging as absl_logging
+
     checkpointer = ocp.StandardCheckpointer()
+    verbosity = absl_logging.get_verbosity()
     try:
-        metadata = checkpointer.metadata(directory)
+        # the step-level _CHECKPOINT_METADATA sits one level up, which Orbax reports as a warning: not news
+        absl_logging.set_verbosity(absl_logging.ERROR)
+        try:
+            metadata = checkpointer.metadata(directory)
+        finally:
+            absl_logging.set_verbosity(verbosity)
         tree = getattr(metadata, "item_metadata", metadata)
         tree = getattr(tree, "tree", tree)
         device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])

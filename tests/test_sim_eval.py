@@ -115,3 +115,15 @@ def test_a_ported_checkpoint_evaluates_like_the_training_checkpoint(run_dir, sin
     assert eval_main.main(["--checkpoint", str(tmp_path / "port"), "--config", config_path("semanticvla"),
                            "--assets", str(run_dir / "assets"), "--out", str(out)] + ARGS) == 0
     np.testing.assert_array_equal(iio.imread(single_eval / "spatial_00.png"), iio.imread(out / "spatial_00.png"))
+
+
+def test_a_corrupt_checkpoint_is_named(run_dir, tmp_path, capsys):
+    import shutil
+
+    step = tmp_path / "run" / "checkpoints" / "2"
+    shutil.copytree(run_dir / "checkpoints" / "2", step)
+    for path in (step / "params").rglob("*"):
+        if path.is_file() and path.name != "_METADATA":
+            path.write_bytes(b"")  # truncated array data
+    assert eval_main.main(["--checkpoint", str(tmp_path / "run")] + ARGS) == 2
+    assert f"cannot restore the params in {step / 'params'}" in capsys.readouterr().err
