@@ -19,9 +19,6 @@ import argparse
 import pathlib
 import sys
 
-SUITE_ORDER = ("spatial", "object", "goal", "10")
-
-
 def parse(argv: list[str]):
     from svla_jax.config_loader import split_config_args
 
@@ -55,9 +52,9 @@ def parse(argv: list[str]):
 
 
 def _suites(name: str) -> list[str]:
-    from svla_jax.sim.tasks import suite_key
+    from svla_jax.sim.tasks import SUITES, suite_key
 
-    return list(SUITE_ORDER) if name == "all" else [suite_key(name)]
+    return list(SUITES) if name == "all" else [suite_key(name)]
 
 
 def _task_ids(suite: str, spec: str) -> list[int]:

@@ -11,8 +11,9 @@ The same transforms as training, in JAX so that they run inside one jitted rollo
 model's size (OpenCV's rule, as two small matrices: area averaging when shrinking by 2x or more,
 bilinear otherwise) after the
 centre crop that OpenVLA applies at evaluation to policies trained with random crops; bounds_q99
-normalisation of proprio and un-normalisation of the arm actions (svla_jax/data/normalization.py);
-the policy's gripper open fraction g -> -sign(2g - 1) (svla_jax/data/gripper.py).
+normalisation of proprio and un-normalisation of the arm actions, and the policy's gripper open
+fraction g -> -sign(2g - 1): the data pipeline's own functions (svla_jax/data/normalization.py,
+gripper.py) run on jax.numpy.
 """
 from __future__ import annotations
 
@@ -24,9 +25,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from svla_jax.data.normalization import Bounds
-
-_EPS = 1e-8
+from svla_jax.data.gripper import open_fraction_to_gripper_command
+from svla_jax.data.normalization import Bounds, normalize, unnormalize
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,28 +84,11 @@ def preprocess_images(images: jax.Array, size: int, center_crop: bool) -> jax.Ar
     return jnp.clip(jnp.round(resized), 0, 255).astype(jnp.uint8)
 
 
-def normalize(x: jax.Array, bounds: Bounds) -> jax.Array:
-    """JAX twin of svla_jax.data.normalization.normalize."""
-    scaled = jnp.clip(2.0 * (x - bounds.q01) / (bounds.q99 - bounds.q01 + _EPS) - 1.0, -1.0, 1.0)
-    y = jnp.where(bounds.mask, scaled, x)
-    return jnp.where(bounds.constant, 0.0, y).astype(jnp.float32)
-
-
-def unnormalize(y: jax.Array, bounds: Bounds) -> jax.Array:
-    """JAX twin of svla_jax.data.normalization.unnormalize."""
-    x = 0.5 * (y + 1.0) * (bounds.q99 - bounds.q01 + _EPS) + bounds.q01
-    return jnp.where(bounds.mask, x, y).astype(jnp.float32)
-
-
-def gripper_command(open_fraction: jax.Array) -> jax.Array:
-    """Policy gripper value (1 = open) -> LIBERO command -1 (open) / +1 (close); 0.5 -> 0 as np.sign."""
-    return -jnp.sign(2.0 * open_fraction - 1.0)
-
-
 def to_env_actions(normalized: jax.Array, action_bounds: Bounds) -> jax.Array:
     """float [..., 7] normalised policy output -> float32 [..., 7] LIBERO commands."""
-    actions = unnormalize(normalized.astype(jnp.float32), action_bounds)
-    return jnp.concatenate([actions[..., :-1], gripper_command(actions[..., -1:])], axis=-1)
+    actions = unnormalize(normalized, action_bounds, xp=jnp)
+    return jnp.concatenate([actions[..., :-1], open_fraction_to_gripper_command(actions[..., -1:], xp=jnp)],
+                           axis=-1)
 
 
 def make_act_fn(model, model_config, statistics: Mapping, prompt: Prompt, *, center_crop: bool) -> Callable:
@@ -126,7 +109,7 @@ def make_act_fn(model, model_config, statistics: Mapping, prompt: Prompt, *, cen
             raise ValueError(f"the env renders {views} cameras, the policy takes {model_config.num_images}")
         rows = lambda a: jnp.broadcast_to(jnp.asarray(a), (worlds,) + a.shape)
         batch = {"images": preprocess_images(images, size, center_crop),
-                 "proprio": normalize(proprio.astype(jnp.float32), proprio_bounds),
+                 "proprio": normalize(proprio, proprio_bounds, xp=jnp),
                  "prompt_tokens": rows(prompt.prompt_tokens), "prompt_mask": rows(prompt.prompt_mask),
                  "text_tokens": rows(prompt.text_tokens), "text_mask": rows(prompt.text_mask)}
         normalized = model.apply({"params": params}, batch, train=False)

@@ -18,14 +18,14 @@ STATS = {"action": {"q01": [-0.5, -0.4, -0.3, -0.2, -0.1, 0.0, 0.0], "q99": [0.5
          "proprio": {"q01": [-0.2] * 8, "q99": [0.3] * 8, "min": [-1] * 7 + [0.1], "max": [1] * 7 + [0.1]}}
 
 
-def test_normalisation_matches_numpy():
+def test_normalisation_on_jax_matches_numpy():
     rng = np.random.default_rng(0)
     for key in ("action", "proprio"):
         bounds = normalization.Bounds.from_statistics(STATS[key])
         x = rng.uniform(-0.8, 0.8, (50, len(bounds.q01))).astype(np.float32)
-        np.testing.assert_allclose(policy_io.normalize(jnp.asarray(x), bounds), normalization.normalize(x, bounds),
-                                   atol=1e-6)
-        np.testing.assert_allclose(policy_io.unnormalize(jnp.asarray(x), bounds),
+        np.testing.assert_allclose(jax.jit(lambda v: normalization.normalize(v, bounds, xp=jnp))(x),
+                                   normalization.normalize(x, bounds), atol=1e-6)
+        np.testing.assert_allclose(jax.jit(lambda v: normalization.unnormalize(v, bounds, xp=jnp))(x),
                                    normalization.unnormalize(x, bounds), atol=1e-6)
 
 

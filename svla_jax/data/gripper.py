@@ -16,9 +16,10 @@ def gripper_to_open_fraction(actions: np.ndarray) -> np.ndarray:
     return out
 
 
-def open_fraction_to_gripper_command(open_fraction: np.ndarray) -> np.ndarray:
+def open_fraction_to_gripper_command(open_fraction: np.ndarray, xp=np) -> np.ndarray:
     """float [...] policy gripper values (1 = open) -> LIBERO commands -1 (open) / +1 (close).
 
     -sign(2g - 1); g = 0.5 exactly maps to 0 (no change), as np.sign does in OpenVLA's eval.
+    `xp`: the array module (numpy, or jax.numpy inside a jitted evaluation).
     """
-    return -np.sign(2.0 * np.asarray(open_fraction, np.float32) - 1.0)
+    return -xp.sign(2.0 * xp.asarray(open_fraction, xp.float32) - 1.0)

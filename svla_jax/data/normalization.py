@@ -40,16 +40,17 @@ class Bounds:
         )
 
 
-def normalize(x: np.ndarray, bounds: Bounds) -> np.ndarray:
-    """float [..., D] -> float32 [..., D] bounds_q99-normalised."""
-    x = np.asarray(x, np.float32)
-    scaled = np.clip(2.0 * (x - bounds.q01) / (bounds.q99 - bounds.q01 + _EPS) - 1.0, -1.0, 1.0)
-    y = np.where(bounds.mask, scaled, x)
-    return np.where(bounds.constant, np.float32(0.0), y).astype(np.float32)
+def normalize(x: np.ndarray, bounds: Bounds, xp=np) -> np.ndarray:
+    """float [..., D] -> float32 [..., D] bounds_q99-normalised. `xp`: the array module (numpy, or
+    jax.numpy inside a jitted evaluation)."""
+    x = xp.asarray(x, xp.float32)
+    scaled = xp.clip(2.0 * (x - bounds.q01) / (bounds.q99 - bounds.q01 + _EPS) - 1.0, -1.0, 1.0)
+    y = xp.where(bounds.mask, scaled, x)
+    return xp.where(bounds.constant, xp.float32(0.0), y).astype(xp.float32)
 
 
-def unnormalize(y: np.ndarray, bounds: Bounds) -> np.ndarray:
+def unnormalize(y: np.ndarray, bounds: Bounds, xp=np) -> np.ndarray:
     """float [..., D] normalised -> float32 [..., D] in data units (exact inverse inside [q01, q99])."""
-    y = np.asarray(y, np.float32)
+    y = xp.asarray(y, xp.float32)
     x = 0.5 * (y + 1.0) * (bounds.q99 - bounds.q01 + _EPS) + bounds.q01
-    return np.where(bounds.mask, x, y).astype(np.float32)
+    return xp.where(bounds.mask, x, y).astype(xp.float32)
