@@ -3,40 +3,21 @@
     python -m bench.sim_fidelity --steps 100 --out sim_fidelity.json
 
 Solver settings of the MJX env (robosuite keeps the scene's own): `--solver default|fast|safe` (Env's
-SOLVER_PRESETS), and `--iterations`, `--ls-iterations`, `--tolerance` overriding the preset; each of
-the three takes a comma list, and every combination is compared against one robosuite rollout per
-suite (the sweep behind docs/SIM.md's "Solver settings"):
+SOLVER_PRESETS), and `--iterations`, `--ls-iterations`, `--tolerance` overriding the preset; each
+takes a comma list (bench/solver_sweep.py), and every combination is compared against one robosuite
+rollout per suite (the sweep behind docs/SIM.md's "Solver settings"):
 
     python -m bench.sim_fidelity --steps 100 --suites spatial --iterations 100,20,10,5,2
 """
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import os
 
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
 
-
-def number_list(kind):
-    """argparse type: a comma list of `kind` values."""
-    return lambda text: [kind(v) for v in text.split(",")]
-
-
-def solver_grid(args) -> list[dict]:
-    """Env solver kwargs for every combination of the --iterations / --ls-iterations / --tolerance lists."""
-    keys = ("solver_iterations", "ls_iterations", "tolerance")
-    lists = [args.iterations or [None], args.ls_iterations or [None], args.tolerance or [None]]
-    return [dict(solver=args.solver, **dict(zip(keys, combo))) for combo in itertools.product(*lists)]
-
-
-def add_solver_args(parser) -> None:
-    parser.add_argument("--solver", default="default", help="Env solver preset (svla_jax.sim.env.SOLVER_PRESETS)")
-    parser.add_argument("--iterations", type=number_list(int), default=None,
-                        help="solver iteration cap(s), comma list (default: the preset's / scene's)")
-    parser.add_argument("--ls-iterations", type=number_list(int), default=None, help="line-search iteration cap(s)")
-    parser.add_argument("--tolerance", type=number_list(float), default=None, help="solver tolerance(s)")
+from bench.solver_sweep import add_solver_args, solver_grid  # noqa: E402  (no JAX import)
 
 
 def main() -> None:
@@ -47,6 +28,7 @@ def main() -> None:
     parser.add_argument("--out", default=None, help="write the JSON report here too (rewritten after each result)")
     add_solver_args(parser)
     args = parser.parse_args()
+    solvers = solver_grid(parser, args)
 
     from svla_jax.sim import load_scene
     from svla_jax.sim.env import Env
@@ -56,7 +38,7 @@ def main() -> None:
     for suite in args.suites:
         scene = load_scene(suite, args.task_id)
         reference = None
-        for kwargs in solver_grid(args):
+        for kwargs in solvers:
             env = Env(scene, image_size=256, **kwargs)
             if reference is None:
                 reference = reference_rollout(env, args.steps)

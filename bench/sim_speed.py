@@ -32,11 +32,12 @@ On CPU, physics only, as in docs/SIM.md's solver sweep:
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import os
 import pathlib
 import time
+
+from bench.solver_sweep import add_solver_args, solver_grid
 
 
 def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, substep: str = "split",
@@ -93,14 +94,11 @@ def main() -> None:
     p.add_argument("--physics-only", action="store_true", help="also measure without rendering")
     p.add_argument("--no-render", action="store_true", help="measure only without rendering")
     p.add_argument("--substep", default="split", help="split, forward_step, or a comma list of them")
-    p.add_argument("--solver", default="default", help="Env solver preset(s), comma list (SOLVER_PRESETS)")
-    p.add_argument("--iterations", default=None, help="solver iteration cap(s), comma list")
-    p.add_argument("--ls-iterations", default=None, help="line-search iteration cap(s), comma list")
-    p.add_argument("--tolerance", default=None, help="solver tolerance(s), comma list")
+    add_solver_args(p)
     p.add_argument("--out", default="sim_speed.json")
     args = p.parse_args()
 
-    from svla_jax.sim.env import SOLVER_PRESETS, SUBSTEP_MODES
+    from svla_jax.sim.env import SUBSTEP_MODES
     from svla_jax.sim.scene import load_scene, load_scene_dir
 
     scene = load_scene_dir(os.path.expanduser(args.scene_dir)) if args.scene_dir else load_scene(args.suite, args.task)
@@ -108,14 +106,7 @@ def main() -> None:
     modes = args.substep.split(",")
     if not set(modes) <= set(SUBSTEP_MODES):
         p.error(f"--substep: each of {args.substep!r} must be one of {SUBSTEP_MODES}")
-    presets = args.solver.split(",")
-    if not set(presets) <= set(SOLVER_PRESETS):
-        p.error(f"--solver: each of {args.solver!r} must be one of {tuple(SOLVER_PRESETS)}")
-    lists = [[int(v) for v in args.iterations.split(",")] if args.iterations else [None],
-             [int(v) for v in args.ls_iterations.split(",")] if args.ls_iterations else [None],
-             [float(v) for v in args.tolerance.split(",")] if args.tolerance else [None]]
-    solvers = [{"solver": preset, "solver_iterations": it, "ls_iterations": ls, "tolerance": tol}
-               for preset in presets for it, ls, tol in itertools.product(*lists)]
+    solvers = solver_grid(p, args)
     renders = ([] if args.no_render else [True]) + ([False] if args.physics_only or args.no_render else [])
     plan = [(int(w), render, mode, solver) for render in renders for w in args.worlds.split(",")
             for mode in modes for solver in solvers]

@@ -134,7 +134,7 @@ class Env:
         if substep not in SUBSTEP_MODES:
             raise ValueError(f"substep must be one of {SUBSTEP_MODES}, got {substep!r}")
         if substep == "split":
-            reason = split_step.unavailable_reason() or split_step.unsupported_reason(scene.mj_model)
+            reason = split_step.unavailable_reason() or split_step.unsupported_reason(self.mj_model)
             if reason:
                 warnings.warn(f"{reason}; Env falls back to substep='forward_step' (mjx.step + mjx.forward)",
                               stacklevel=2)

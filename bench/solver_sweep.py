@@ -1,0 +1,34 @@
+"""Command-line solver sweeps shared by bench/sim_fidelity.py and bench/sim_speed.py.
+
+`--solver` (Env's SOLVER_PRESETS) and `--iterations`, `--ls-iterations`, `--tolerance` (overriding the
+preset) each take a comma list; `solver_grid(args)` gives Env keyword arguments for every combination.
+"""
+from __future__ import annotations
+
+import argparse
+import itertools
+
+
+def comma_list(kind):
+    """argparse type: a comma list of `kind` values."""
+    return lambda text: [kind(v) for v in text.split(",")]
+
+
+def add_solver_args(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--solver", type=comma_list(str), default=["default"],
+                        help="Env solver preset(s), comma list (svla_jax.sim.env.SOLVER_PRESETS)")
+    parser.add_argument("--iterations", type=comma_list(int), default=None,
+                        help="solver iteration cap(s), comma list (default: the preset's / scene's)")
+    parser.add_argument("--ls-iterations", type=comma_list(int), default=None, help="line-search iteration cap(s)")
+    parser.add_argument("--tolerance", type=comma_list(float), default=None, help="solver tolerance(s)")
+
+
+def solver_grid(parser: argparse.ArgumentParser, args) -> list[dict]:
+    """Env solver kwargs for every (preset, iterations, ls_iterations, tolerance) combination."""
+    from svla_jax.sim.env import SOLVER_PRESETS
+
+    if not set(args.solver) <= set(SOLVER_PRESETS):
+        parser.error(f"--solver: each of {','.join(args.solver)!r} must be one of {tuple(SOLVER_PRESETS)}")
+    lists = [args.iterations or [None], args.ls_iterations or [None], args.tolerance or [None]]
+    return [{"solver": preset, "solver_iterations": it, "ls_iterations": ls, "tolerance": tol}
+            for preset in args.solver for it, ls, tol in itertools.product(*lists)]
