@@ -119,76 +119,41 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
                    device=str(jax.devices()[0].device_kind), jax=jax.__version__), out)
 
 
-def bench_torch(name: str, batches: list[int], runs: int, prompt_len: int, out):
-    """PyTorch eager reference with the same shapes: towers on B*2 images, text tower (if the config
-    has an ID-Pruner), projector, LLM over the policy's sequence length, the action heads."""
+def bench_torch(name: str, batches: list[int], runs: int, prompt_len: int, out, full_size: bool = True):
+    """PyTorch eager reference with the same shapes (bench/torch_reference.py): towers on B*2 images,
+    the text tower (if the config has an ID-Pruner), projector, LLM over the policy's sequence length
+    with the visual tokens at its start, the action heads."""
     import timm
     import torch
-    from torch import nn
-    from transformers import LlamaConfig, LlamaModel, SiglipTextConfig, SiglipTextModel
+    import transformers
 
     sys.path.insert(0, ROOT)
+    from bench.torch_reference import TorchPipeline
     from svla_jax.config_loader import load_config
     from svla_jax.models import SemanticVLAConfig
 
     config = load_config(_config_path(name), [f"prompt_len={prompt_len}"])
     c = SemanticVLAConfig.from_dict(config.model)
+    device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    previous = torch.get_default_dtype()
     torch.set_default_dtype(torch.bfloat16)
-    device = torch.device("cuda")
     with device:
-        dino = timm.create_model("vit_large_patch14_reg4_dinov2", pretrained=False, img_size=224, num_classes=0)
-        siglip = timm.create_model("vit_so400m_patch14_siglip_224", pretrained=False, num_classes=0)
-        text = None
-        if "id" in (c.dino_pruner, c.siglip_pruner):
-            text = SiglipTextModel(SiglipTextConfig(vocab_size=32000, hidden_size=1152, intermediate_size=4304,
-                                                    num_hidden_layers=27, num_attention_heads=16,
-                                                    max_position_embeddings=64))
-        llm = LlamaModel(LlamaConfig(vocab_size=32064, hidden_size=4096, intermediate_size=11008,
-                                     num_hidden_layers=32, num_attention_heads=32, num_key_value_heads=32,
-                                     attn_implementation="sdpa"))
-        wide = c.dino.width + c.siglip.width
-        projector = nn.Sequential(nn.Linear(wide, 4 * wide), nn.GELU(), nn.Linear(4 * wide, 4096), nn.GELU(),
-                                  nn.Linear(4096, 4096))
-
-        def mlp_resnet(out_dim):
-            return nn.Sequential(nn.LayerNorm(c.tokens_per_step * 4096), nn.Linear(c.tokens_per_step * 4096, 4096),
-                                 nn.ReLU(), nn.LayerNorm(4096), nn.Linear(4096, 4096), nn.ReLU(),
-                                 nn.LayerNorm(4096), nn.Linear(4096, 4096), nn.ReLU(), nn.LayerNorm(4096),
-                                 nn.Linear(4096, out_dim))
-        heads = [mlp_resnet(d) for d in ((3, 3, 1) if c.action_head == "sa_coupler" else (7,))]
-    for module in [dino, siglip, text, llm, projector, *heads]:
-        if module is not None:
-            module.eval()
-    seq_len = c.seq_len(prompt_len)
-    kept = c.num_kept_tokens
-
-    def forward(images, text_ids, embeds):
-        flat = images.flatten(0, 1)
-        d = dino.forward_features(flat)
-        s = siglip.forward_features(flat)
-        if text is not None:
-            text(input_ids=text_ids)
-        fused = projector(torch.cat([d[:, -kept:], s[:, -kept:]], dim=-1))
-        hidden = llm(inputs_embeds=embeds).last_hidden_state
-        steps = hidden[:, -c.num_action_tokens - 1:-1].reshape(hidden.shape[0], c.action_chunk, -1)
-        return fused, [h(steps) for h in heads]
-
-    import transformers
+        pipeline = TorchPipeline(c, full_size).eval()
+    torch.set_default_dtype(previous)
+    sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     for batch_size in batches:
-        images = torch.rand(batch_size, c.num_images, 3, 224, 224, device=device)
-        text_ids = torch.randint(0, 32000, (batch_size, 64), device=device)
-        embeds = torch.randn(batch_size, seq_len, 4096, device=device)
+        inputs = pipeline.example_inputs(batch_size, prompt_len, device)
 
         def step():
             with torch.inference_mode():
-                forward(images, text_ids, embeds)
-            torch.cuda.synchronize()
+                pipeline(*inputs)
+            sync()
 
         seconds = _median_seconds(step, runs)
         _emit(dict(framework="torch-eager", config=name, batch=batch_size, latency_ms=round(seconds * 1e3, 3),
-                   actions_per_s=round(batch_size * c.action_chunk / seconds, 1), llm_seq_len=seq_len,
-                   device=torch.cuda.get_device_name(), torch=torch.__version__, timm=timm.__version__,
-                   transformers=transformers.__version__), out)
+                   actions_per_s=round(batch_size * c.action_chunk / seconds, 1), llm_seq_len=c.seq_len(prompt_len),
+                   device=torch.cuda.get_device_name() if device.type == "cuda" else "cpu", torch=torch.__version__,
+                   timm=timm.__version__, transformers=transformers.__version__), out)
 
 
 def main(argv=None):
@@ -211,7 +176,7 @@ def main(argv=None):
         return
     if args.part == "torch":
         for name in names:
-            bench_torch(name, batches, args.runs, args.prompt_len, args.out)
+            bench_torch(name, batches, args.runs, args.prompt_len, args.out, full_size=":" not in name)
         return
     # Each framework in its own process, so neither holds GPU memory while the other runs; config by
     # config, so that a time limit still leaves both figures for the configs measured so far.

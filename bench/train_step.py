@@ -1,6 +1,6 @@
 """Train-step speed: the JAX SemanticVLA step against a PyTorch + PEFT reference on the same shapes.
 
-    python -m bench.train_step --out DIR [--batch 16] [--steps 10] [--which jax,jax_llm,torch] [--tiny]
+    python -m bench.train_step --out DIR [--batch 16] [--steps 10] [--which jax,torch_full,jax_llm,torch] [--tiny]
 
 Runs each measurement in its own subprocess (so JAX and PyTorch never share the GPU's memory) and
 writes DIR/<which>.json plus DIR/summary.json:
@@ -10,6 +10,9 @@ writes DIR/<which>.json plus DIR/summary.json:
            AdamW, the train step of train/step.py (jit, donated state), batch B, prompt 48 tokens
   jax_llm  the same step on the Llama-2-7B alone (LoRA r=64 on all its linears), B sequences of the
            policy's LLM length (a like-for-like comparison with `torch`)
+  torch_full  the whole pipeline's shapes in PyTorch (bench/torch_reference.py: timm towers, HF text
+           tower and Llama, projector, heads) with PEFT LoRA r=64 on the towers' and the LLM's linears:
+           the like-for-like reference of `jax`
   torch    HF transformers LlamaModel with Llama-2-7B shapes, PEFT LoRA r=64 alpha=128 'all-linear',
            adapters in fp32 (PEFT's default), bf16 autocast, torch.optim.AdamW; B sequences of the
            policy's LLM length; loss on the action placeholders' hidden states as in the policy
@@ -238,12 +241,66 @@ def bench_torch(batch_size: int, steps: int, tiny: bool) -> dict:
     )
 
 
+def bench_torch_full(batch_size: int, steps: int, tiny: bool) -> dict:
+    """The whole pipeline's shapes in PyTorch (bench/torch_reference.py) with PEFT LoRA r=64 on every
+    linear of both towers' blocks and the LLM's layers, projector and heads trained in full (fp32
+    masters), bf16 autocast, torch.optim.AdamW, L1 loss on the heads' outputs."""
+    import torch
+
+    from bench.torch_reference import TorchPipeline, add_lora
+
+    cfg = model_config(tiny)
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    torch.manual_seed(0)
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.bfloat16)
+    with torch.device(device):
+        pipeline = TorchPipeline(cfg, full_size=not tiny)
+    torch.set_default_dtype(previous)
+    pipeline.projector.float()
+    pipeline.heads.float()
+    model = add_lora(pipeline, cfg.lora.rank, cfg.lora.alpha)
+    model.train()
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    optimizer = torch.optim.AdamW(trainable, lr=5e-4, weight_decay=0.0)
+    inputs = pipeline.example_inputs(batch_size, TINY_PROMPT_LEN if tiny else PROMPT_LEN, device)
+    holder = {}
+
+    def run():
+        with torch.autocast(device, dtype=torch.bfloat16):
+            outputs = model(*inputs)
+        loss = sum(out.float().abs().mean() for out in outputs)
+        loss.backward()
+        optimizer.step()
+        optimizer.zero_grad(set_to_none=True)
+        holder["loss"] = loss
+
+    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
+    for _ in range(3):
+        run()
+    sync()
+    if device == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    times = _time_steps(run, steps, sync)
+    step_s = statistics.median(times)
+    return dict(
+        which="torch_full", device=torch.cuda.get_device_name() if device == "cuda" else "cpu",
+        torch=torch.__version__, batch=batch_size, llm_seq_len=cfg.seq_len(TINY_PROMPT_LEN if tiny else PROMPT_LEN),
+        params_total=int(sum(p.numel() for p in model.parameters())),
+        params_trainable=int(sum(p.numel() for p in trainable)),
+        step_ms=round(1e3 * step_s, 2), step_ms_all=[round(1e3 * t, 2) for t in times],
+        samples_per_s=round(batch_size / step_s, 2),
+        peak_memory_gib=round(torch.cuda.max_memory_allocated() / 2**30, 2) if device == "cuda" else None,
+        loss=float(holder["loss"].detach()),
+    )
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", required=True, help="directory for the JSON results")
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--steps", type=int, default=10)
-    parser.add_argument("--which", default="jax,jax_llm,torch", help="comma-separated: jax, jax_llm, torch")
+    parser.add_argument("--which", default="jax,torch_full,jax_llm,torch", help="comma-separated: jax, jax_llm, torch_full, torch")
     parser.add_argument("--tiny", action="store_true", help="tiny shapes (CPU check of the script)")
     parser.add_argument("--remat", action="store_true", help="rematerialise each LLM layer")
     parser.add_argument("--devices", type=int, default=1, help="JAX: devices in the mesh (--batch is per device)")
@@ -256,6 +313,8 @@ def main(argv=None) -> int:
     if args.one:
         if args.one == "torch":
             result = bench_torch(args.batch, args.steps, args.tiny)
+        elif args.one == "torch_full":
+            result = bench_torch_full(args.batch, args.steps, args.tiny)
         else:
             result = bench_jax(args.one, args.batch, args.steps, args.tiny, args.remat, args.devices, args.fsdp)
         (out / f"{args.one}.json").write_text(json.dumps(result, indent=1))
@@ -279,6 +338,10 @@ def main(argv=None) -> int:
         print(which, json.dumps(summary[which])[:2000], flush=True)
     if "jax" in summary and "torch" in summary and "samples_per_s" in summary["jax"] and "samples_per_s" in summary["torch"]:
         summary["speedup_jax_vs_torch"] = round(summary["jax"]["samples_per_s"] / summary["torch"]["samples_per_s"], 3)
+    if "jax" in summary and "torch_full" in summary and "samples_per_s" in summary["jax"] \
+            and "samples_per_s" in summary["torch_full"]:
+        summary["speedup_jax_vs_torch_full"] = round(
+            summary["jax"]["samples_per_s"] / summary["torch_full"]["samples_per_s"], 3)
     if "jax_llm" in summary and "torch" in summary and "samples_per_s" in summary["jax_llm"] \
             and "samples_per_s" in summary["torch"]:
         summary["speedup_jax_llm_vs_torch"] = round(
