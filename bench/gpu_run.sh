@@ -24,7 +24,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu
 part=${1:-latency}
 case "$part" in
   latency)
-    timeout 540 python -m bench.latency --torch --attention-impl cudnn --batches 1,8,64 --runs 50 \
+    timeout 480 python -m bench.latency --torch --attention-impl cudnn --batches 1,8,64 --runs 50 \
       --out "$OUT/latency.jsonl" > "$OUT/latency.log" 2>&1
     echo "latency exit $?" >> "$OUT/status.txt"
     ;;
