@@ -23,10 +23,13 @@ export HF_HUB_OFFLINE=1 TF_CPP_MIN_LOG_LEVEL=2 XLA_PYTHON_CLIENT_MEM_FRACTION=0.
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.csv" 2>&1
 part=${1:-latency}
 case "$part" in
-  latency)
-    timeout 480 python -m bench.latency --torch --attention-impl cudnn --batches 1,8,64 --runs 50 \
+  latency)  # XLA's default attention (measured 2026-12-15), then semanticvla at batch 1 with cuDNN attention
+    timeout 420 python -m bench.latency --torch --batches 1,8,64 --runs 50 \
       --out "$OUT/latency.jsonl" > "$OUT/latency.log" 2>&1
     echo "latency exit $?" >> "$OUT/status.txt"
+    timeout 120 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn --batches 1 --runs 50 \
+      --out "$OUT/latency.jsonl" > "$OUT/latency_cudnn.log" 2>&1
+    echo "latency cudnn exit $?" >> "$OUT/status.txt"
     ;;
   train)
     timeout 560 python -m bench.train_step --which jax,torch_full,jax_llm,torch --batch 16 --steps 10 \

@@ -49,22 +49,16 @@ def _emit(result: dict, out: str | None):
 
 
 def random_bf16_params(model, model_config, prompt_len: int, text_len: int):
-    """N(0, 0.02) bf16 weights of the right shapes, made on the device without compiling the model's
-    own initialiser (which would trace and compile the whole network once more)."""
+    """N(0, 0.02) bf16 weights of the model's shapes (bench/random_weights.py: without compiling the
+    model's own initialiser)."""
     import jax
     import jax.numpy as jnp
+    from bench.random_weights import random_params
     from svla_jax.models import example_batch, init_params
 
     batch = example_batch(model_config, 1, prompt_len, text_len)
     shapes = jax.eval_shape(lambda: init_params(model, jax.random.PRNGKey(0), batch))
-    leaves, treedef = jax.tree.flatten(shapes)
-
-    @jax.jit
-    def make(key):
-        keys = jax.random.split(key, len(leaves))
-        return [0.02 * jax.random.normal(k, leaf.shape, jnp.bfloat16) for k, leaf in zip(keys, leaves)]
-
-    return jax.block_until_ready(jax.tree.unflatten(treedef, make(jax.random.PRNGKey(0))))
+    return random_params(jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, jnp.bfloat16), shapes))
 
 
 def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attention_impl: str | None, out,

@@ -91,6 +91,7 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
     import jax
     import jax.numpy as jnp
 
+    from bench.random_weights import random_params
     from svla_jax import optim, sharding
     from svla_jax.models.llama import Llama
     from svla_jax.models.masks import attention_mask, positions_from_valid
@@ -137,11 +138,15 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
 
     abstract_params = jax.eval_shape(init, key)
     mask = mask_of(abstract_params)
-    make_state = lambda k: create_state(init(k), mask, opt, frozen_dtype=jnp.bfloat16)
-    abstract_state = jax.eval_shape(make_state, key)
+    make_state = lambda params: create_state(params, mask, opt, frozen_dtype=jnp.bfloat16)
+    abstract_state = jax.eval_shape(make_state, abstract_params)
     shardings = sharding.tree_shardings(abstract_state, mesh)
     t0 = time.perf_counter()
-    state = jax.jit(make_state, out_shardings=shardings)(key)
+    # random weights without compiling the model's initialiser (minutes at full size: bench/random_weights.py);
+    # frozen leaves drawn directly in their bf16 storage dtype, trainable ones as fp32 masters
+    draw = jax.tree.map(lambda leaf, trainable: jax.ShapeDtypeStruct(leaf.shape, leaf.dtype if trainable
+                                                                     else jnp.bfloat16), abstract_params, mask)
+    state = jax.jit(make_state, out_shardings=shardings, donate_argnums=0)(random_params(draw, key))
     jax.block_until_ready(state)
     init_s = time.perf_counter() - t0
     step = jit_train_step(step_fn, mesh, shardings)

@@ -22,7 +22,11 @@ def dot_product_attention(
     if query.shape[2] % key.shape[2]:
         raise ValueError(f"{query.shape[2]} query heads are not a multiple of {key.shape[2]} KV heads")
     if implementation == "cudnn" and mask is not None:
-        # cuDNN takes an additive bias rather than an arbitrary boolean mask.
+        # cuDNN takes an additive bias rather than an arbitrary boolean mask, and only one with the full
+        # [T, S] extent (a key-padding mask [B, 1, 1, S] is rejected); batch and heads may stay broadcast.
+        mask = jnp.asarray(mask)
+        mask = mask.reshape((1,) * (4 - mask.ndim) + mask.shape)
+        mask = jnp.broadcast_to(mask, mask.shape[:2] + (query.shape[1], key.shape[1]))
         bias = jnp.where(mask, 0.0, jnp.finfo(query.dtype).min / 2).astype(query.dtype)
         return jax.nn.dot_product_attention(query, key, value, bias=bias, implementation="cudnn")
     return jax.nn.dot_product_attention(query, key, value, mask=mask, implementation=implementation)

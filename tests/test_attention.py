@@ -1,0 +1,52 @@
+"""svla_jax.models.attention: the masked paths against a NumPy softmax, and the cuDNN call's bias layout
+(cuDNN itself needs a GPU; the call is intercepted to check what it would receive)."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from svla_jax.models import attention
+
+
+def _reference(q, k, v, mask):
+    group = q.shape[2] // k.shape[2]
+    k, v = np.repeat(k, group, axis=2), np.repeat(v, group, axis=2)
+    logits = np.einsum("btnh,bsnh->bnts", q, k) / np.sqrt(q.shape[-1])
+    logits = np.where(np.broadcast_to(mask, logits.shape), logits, -np.inf)
+    weights = np.exp(logits - logits.max(-1, keepdims=True))
+    weights /= weights.sum(-1, keepdims=True)
+    return np.einsum("bnts,bsnh->btnh", weights, v)
+
+
+@pytest.mark.parametrize("mask_shape", [(2, 1, 1, 7), (2, 1, 5, 7), (1, 1, 5, 7)])
+def test_masked_attention_matches_numpy(mask_shape):
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(2, 5, 4, 8)).astype(np.float32)
+    k = rng.normal(size=(2, 7, 2, 8)).astype(np.float32)
+    v = rng.normal(size=(2, 7, 2, 8)).astype(np.float32)
+    mask = rng.random(mask_shape) > 0.3
+    mask[..., 0] = True  # every query attends to something
+    out = attention.dot_product_attention(jnp.asarray(q), jnp.asarray(k), jnp.asarray(v), jnp.asarray(mask))
+    np.testing.assert_allclose(np.asarray(out), _reference(q, k, v, mask), rtol=1e-5, atol=1e-5)
+
+
+@pytest.mark.parametrize("mask_shape", [(3, 1, 1, 7), (3, 1, 5, 7), (5, 7)])
+def test_cudnn_gets_a_full_extent_bias(monkeypatch, mask_shape):
+    seen = {}
+
+    def fake(query, key, value, bias=None, mask=None, implementation=None):
+        seen.update(bias=bias, mask=mask, implementation=implementation)
+        return query
+
+    monkeypatch.setattr(jax.nn, "dot_product_attention", fake)
+    q = jnp.zeros((3, 5, 4, 8), jnp.bfloat16)
+    kv = jnp.zeros((3, 7, 4, 8), jnp.bfloat16)
+    mask = np.ones(mask_shape, bool)
+    mask[..., -1] = False
+    attention.dot_product_attention(q, kv, kv, jnp.asarray(mask), "cudnn")
+    bias = seen["bias"]
+    assert seen["implementation"] == "cudnn" and seen["mask"] is None
+    assert bias.ndim == 4 and bias.shape[2:] == (5, 7) and bias.dtype == jnp.bfloat16
+    assert bias.shape[0] in (1, 3) and bias.shape[1] == 1
+    assert np.all(np.asarray(bias[..., :-1], np.float32) == 0)
+    assert np.all(np.asarray(bias[..., -1], np.float32) < -1e30)
