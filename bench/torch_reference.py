@@ -31,6 +31,18 @@ def _tower(timm_name: str, vit, full_size: bool) -> nn.Module:
     return timm.create_model(timm_name, pretrained=False, num_classes=0, **dims)
 
 
+def hf_llama(llm) -> nn.Module:
+    """HF transformers LlamaModel (SDPA attention) of a svla_jax LlamaConfig's shapes."""
+    from transformers import LlamaConfig, LlamaModel
+
+    hf = LlamaConfig(vocab_size=llm.vocab_size, hidden_size=llm.width, intermediate_size=llm.mlp_dim,
+                     num_hidden_layers=llm.depth, num_attention_heads=llm.num_heads,
+                     num_key_value_heads=llm.num_kv_heads, rms_norm_eps=llm.norm_eps, rope_theta=llm.rope_theta,
+                     max_position_embeddings=2048)
+    hf._attn_implementation = "sdpa"
+    return LlamaModel(hf)
+
+
 class MLPResNetHead(nn.Module):
     def __init__(self, in_dim: int, width: int, out_dim: int):
         super().__init__()
@@ -48,7 +60,7 @@ class TorchPipeline(nn.Module):
     -> list of head outputs [B, K, d] (one per head)."""
 
     def __init__(self, c, full_size: bool = True):
-        from transformers import LlamaConfig, LlamaModel, SiglipTextConfig, SiglipTextModel
+        from transformers import SiglipTextConfig, SiglipTextModel
 
         super().__init__()
         self.c = c
@@ -62,12 +74,7 @@ class TorchPipeline(nn.Module):
                 num_hidden_layers=t.depth, num_attention_heads=t.num_heads, max_position_embeddings=t.max_len))
             self.text.requires_grad_(False)  # frozen, as in the policy
         llm = c.llm
-        hf = LlamaConfig(vocab_size=llm.vocab_size, hidden_size=llm.width, intermediate_size=llm.mlp_dim,
-                         num_hidden_layers=llm.depth, num_attention_heads=llm.num_heads,
-                         num_key_value_heads=llm.num_kv_heads, rms_norm_eps=llm.norm_eps, rope_theta=llm.rope_theta,
-                         max_position_embeddings=2048)
-        hf._attn_implementation = "sdpa"
-        self.llm = LlamaModel(hf)
+        self.llm = hf_llama(llm)
         wide = self.dino.embed_dim + self.siglip.embed_dim
         self.projector = nn.Sequential(nn.Linear(wide, 4 * wide), nn.GELU(), nn.Linear(4 * wide, llm.width),
                                        nn.GELU(), nn.Linear(llm.width, llm.width))

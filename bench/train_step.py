@@ -189,40 +189,18 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
     )
 
 
-def bench_torch(batch_size: int, steps: int, tiny: bool) -> dict:
+def _time_torch_steps(model, loss_of, steps: int, device: str) -> dict:
+    """AdamW (lr 5e-4) on model's trainable parameters, bf16 autocast; loss_of(model) -> scalar loss.
+    3 warm-up steps, then `steps` timed ones -> the shared result fields."""
     import torch
-    from peft import LoraConfig, get_peft_model
-    from transformers import LlamaConfig, LlamaModel
 
-    cfg = model_config(tiny)
-    llm = cfg.llm
-    prompt_len = TINY_PROMPT_LEN if tiny else PROMPT_LEN
-    seq_len = cfg.seq_len(prompt_len)
-    start = cfg.action_start(prompt_len)
-    device = "cuda" if torch.cuda.is_available() else "cpu"
-    hf = LlamaConfig(vocab_size=llm.vocab_size, hidden_size=llm.width, intermediate_size=llm.mlp_dim,
-                     num_hidden_layers=llm.depth, num_attention_heads=llm.num_heads,
-                     num_key_value_heads=llm.num_kv_heads, rms_norm_eps=llm.norm_eps, rope_theta=llm.rope_theta,
-                     max_position_embeddings=2048)
-    hf._attn_implementation = "sdpa"
-    torch.manual_seed(0)
-    previous = torch.get_default_dtype()
-    torch.set_default_dtype(torch.bfloat16)
-    with torch.device(device):
-        model = LlamaModel(hf)
-    torch.set_default_dtype(previous)
-    model = get_peft_model(model, LoraConfig(r=64, lora_alpha=128, lora_dropout=0.0, target_modules="all-linear"))
-    model.train()
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(trainable, lr=5e-4, weight_decay=0.0)
-    ids = torch.randint(3, llm.vocab_size, (batch_size, seq_len), device=device)
-    target = torch.zeros(batch_size, cfg.num_action_tokens, llm.width, device=device)
     holder = {}
 
     def run():
         with torch.autocast(device, dtype=torch.bfloat16):
-            hidden = model(input_ids=ids).last_hidden_state
-        loss = (hidden[:, start:start + cfg.num_action_tokens].float() - target).abs().mean()
+            loss = loss_of(model)
         loss.backward()
         optimizer.step()
         optimizer.zero_grad(set_to_none=True)
@@ -237,13 +215,45 @@ def bench_torch(batch_size: int, steps: int, tiny: bool) -> dict:
     times = _time_steps(run, steps, sync)
     step_s = statistics.median(times)
     return dict(
-        which="torch", device=torch.cuda.get_device_name() if device == "cuda" else "cpu", torch=torch.__version__,
-        batch=batch_size, llm_seq_len=seq_len, params_trainable=int(sum(p.numel() for p in trainable)),
-        step_ms=round(1e3 * step_s, 2), step_ms_all=[round(1e3 * t, 2) for t in times],
-        samples_per_s=round(batch_size / step_s, 2),
+        device=torch.cuda.get_device_name() if device == "cuda" else "cpu", torch=torch.__version__,
+        params_trainable=int(sum(p.numel() for p in trainable)),
+        step_ms=round(1e3 * step_s, 2), step_ms_all=[round(1e3 * t, 2) for t in times], step_s=step_s,
         peak_memory_gib=round(torch.cuda.max_memory_allocated() / 2**30, 2) if device == "cuda" else None,
         loss=float(holder["loss"].detach()),
     )
+
+
+def bench_torch(batch_size: int, steps: int, tiny: bool) -> dict:
+    import torch
+    from peft import LoraConfig, get_peft_model
+
+    from bench.torch_reference import hf_llama
+
+    cfg = model_config(tiny)
+    llm = cfg.llm
+    prompt_len = TINY_PROMPT_LEN if tiny else PROMPT_LEN
+    seq_len = cfg.seq_len(prompt_len)
+    start = cfg.action_start(prompt_len)
+    device = "cuda" if torch.cuda.is_available() else "cpu"
+    torch.manual_seed(0)
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.bfloat16)
+    with torch.device(device):
+        model = hf_llama(llm)
+    torch.set_default_dtype(previous)
+    model = get_peft_model(model, LoraConfig(r=64, lora_alpha=128, lora_dropout=0.0, target_modules="all-linear"))
+    model.train()
+    ids = torch.randint(3, llm.vocab_size, (batch_size, seq_len), device=device)
+    target = torch.zeros(batch_size, cfg.num_action_tokens, llm.width, device=device)
+
+    def loss_of(model):
+        hidden = model(input_ids=ids).last_hidden_state
+        return (hidden[:, start:start + cfg.num_action_tokens].float() - target).abs().mean()
+
+    timing = _time_torch_steps(model, loss_of, steps, device)
+    step_s = timing.pop("step_s")
+    return dict(which="torch", batch=batch_size, llm_seq_len=seq_len, samples_per_s=round(batch_size / step_s, 2),
+                **timing)
 
 
 def bench_torch_full(batch_size: int, steps: int, tiny: bool) -> dict:
@@ -266,38 +276,14 @@ def bench_torch_full(batch_size: int, steps: int, tiny: bool) -> dict:
     pipeline.heads.float()
     model = add_lora(pipeline, cfg.lora.rank, cfg.lora.alpha)
     model.train()
-    trainable = [p for p in model.parameters() if p.requires_grad]
-    optimizer = torch.optim.AdamW(trainable, lr=5e-4, weight_decay=0.0)
-    inputs = pipeline.example_inputs(batch_size, TINY_PROMPT_LEN if tiny else PROMPT_LEN, device)
-    holder = {}
-
-    def run():
-        with torch.autocast(device, dtype=torch.bfloat16):
-            outputs = model(*inputs)
-        loss = sum(out.float().abs().mean() for out in outputs)
-        loss.backward()
-        optimizer.step()
-        optimizer.zero_grad(set_to_none=True)
-        holder["loss"] = loss
-
-    sync = torch.cuda.synchronize if device == "cuda" else (lambda: None)
-    for _ in range(3):
-        run()
-    sync()
-    if device == "cuda":
-        torch.cuda.reset_peak_memory_stats()
-    times = _time_steps(run, steps, sync)
-    step_s = statistics.median(times)
-    return dict(
-        which="torch_full", device=torch.cuda.get_device_name() if device == "cuda" else "cpu",
-        torch=torch.__version__, batch=batch_size, llm_seq_len=cfg.seq_len(TINY_PROMPT_LEN if tiny else PROMPT_LEN),
-        params_total=int(sum(p.numel() for p in model.parameters())),
-        params_trainable=int(sum(p.numel() for p in trainable)),
-        step_ms=round(1e3 * step_s, 2), step_ms_all=[round(1e3 * t, 2) for t in times],
-        samples_per_s=round(batch_size / step_s, 2),
-        peak_memory_gib=round(torch.cuda.max_memory_allocated() / 2**30, 2) if device == "cuda" else None,
-        loss=float(holder["loss"].detach()),
-    )
+    prompt_len = TINY_PROMPT_LEN if tiny else PROMPT_LEN
+    inputs = pipeline.example_inputs(batch_size, prompt_len, device)
+    timing = _time_torch_steps(model, lambda model: sum(out.float().abs().mean() for out in model(*inputs)),
+                               steps, device)
+    step_s = timing.pop("step_s")
+    return dict(which="torch_full", batch=batch_size, llm_seq_len=cfg.seq_len(prompt_len),
+                params_total=int(sum(p.numel() for p in model.parameters())),
+                samples_per_s=round(batch_size / step_s, 2), **timing)
 
 
 def main(argv=None) -> int:
