@@ -137,7 +137,8 @@ def _ported_params(path: pathlib.Path, cfg) -> dict:
 
     model_config = SemanticVLAConfig.from_dict(cfg.model)
     model = SemanticVLA(model_config)
-    fresh = jax.jit(lambda key: init_params(model, key, example_batch(model_config, 1, 4)))(jax.random.PRNGKey(0))
+    # op by op rather than one jit: the initialiser's compile takes minutes at full size (train/loop.py)
+    fresh = init_params(model, jax.random.PRNGKey(0), example_batch(model_config, 1, 4))
     ported, meta = load_ported(path)
     lora_scale = model_config.lora.scale if model_config.lora.enabled else None
     merged = merge_into(fresh, ported, lora_scale=lora_scale, meta=meta)

@@ -127,6 +127,23 @@ def tree_shardings(tree: Any, mesh: Mesh, mesh_config=None) -> Any:
         tree)
 
 
+def global_arrays(tree: Any, shardings: Any) -> Any:
+    """Host-local arrays holding the same values on every process (e.g. an initialiser run with the
+    same key everywhere) -> global jax.Arrays with `shardings` (a matching tree of NamedShardings).
+    Leaf by leaf, so at most one local leaf is held twice; a leaf already placed as asked is kept as is."""
+    leaves, treedef = jax.tree.flatten(tree)
+    targets = treedef.flatten_up_to(shardings)
+    placed = []
+    for i, target in enumerate(targets):
+        local, leaves[i] = leaves[i], None
+        if isinstance(local, jax.Array) and local.sharding.is_equivalent_to(target, local.ndim):
+            placed.append(local)  # already where it belongs (one device): no copy
+        else:
+            placed.append(jax.make_array_from_callback(np.shape(local), target, lambda index, v=local: v[index]))
+        del local
+    return jax.tree.unflatten(treedef, placed)
+
+
 def replicated(mesh: Mesh) -> NamedSharding:
     return NamedSharding(mesh, PartitionSpec())
 

@@ -126,3 +126,18 @@ def test_sharding_rules():
     with pytest.raises(ValueError, match="exceeds the 8 devices"):
         sharding.make_mesh({"data": 4, "fsdp": 4})
     assert sharding.mesh_shape({"data": -1, "fsdp": 2}, 8) == (4, 2)
+
+
+def test_global_arrays_places_local_values_with_the_asked_shardings():
+    from svla_jax import sharding
+
+    mesh = sharding.make_mesh({"data": 2, "fsdp": 4})
+    tree = {"w": jnp.arange(64.0).reshape(8, 8), "b": jnp.arange(3.0)}
+    wanted = {"w": jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("fsdp", None)),
+              "b": sharding.replicated(mesh)}
+    placed = sharding.global_arrays(tree, wanted)
+    for name in tree:
+        assert placed[name].sharding.is_equivalent_to(wanted[name], tree[name].ndim)
+        np.testing.assert_array_equal(np.asarray(placed[name]), np.asarray(tree[name]))
+    one = jax.sharding.SingleDeviceSharding(tree["b"].devices().pop())
+    assert sharding.global_arrays({"b": tree["b"]}, {"b": one})["b"] is tree["b"]  # no copy

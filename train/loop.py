@@ -57,7 +57,7 @@ class Setup:
     schedule: Any
     abstract_state: TrainState
     shardings: TrainState  # NamedShardings shaped like the state
-    init: Callable[[jax.Array], TrainState]  # jitted: key -> fresh state, sharded
+    init: Callable[[jax.Array], TrainState]  # key -> fresh state, sharded
     step: Callable  # jitted train_step(state, batch, rng) -> (state, metrics), state donated
 
 
@@ -76,14 +76,23 @@ def build(config, mesh: jax.sharding.Mesh | None = None) -> Setup:
     abstract_params = jax.eval_shape(lambda k: init_params(model, k, init_batch), jax.random.PRNGKey(0))
     mask = trainable_mask(abstract_params, model_config)
 
-    def fresh(key):
-        return create_state(init_params(model, key, init_batch), mask, optimizer, frozen_dtype)
-
-    abstract_state = jax.eval_shape(fresh, jax.random.PRNGKey(0))
+    to_state = lambda params: create_state(params, mask, optimizer, frozen_dtype)
+    abstract_state = jax.eval_shape(to_state, abstract_params)
     shardings = sharding.tree_shardings(abstract_state, mesh, config.get("mesh"))
+    param_shardings = sharding.tree_shardings(abstract_params, mesh, config.get("mesh"))
+    to_state = jax.jit(to_state, in_shardings=(param_shardings,), out_shardings=shardings, donate_argnums=0)
+
+    def fresh(key):
+        # The initialiser runs op by op, not under one jit: at full size its ~2,300 random leaves in one
+        # program take many minutes to compile (XLA's slow-compile alarm on the CPU; over 7 minutes on
+        # an H100 for the random draws alone), while op by op one compiled kernel serves every leaf of a
+        # shape. Every process draws the same values from the same key and keeps its own shards.
+        params = init_params(model, key, init_batch)
+        return to_state(sharding.global_arrays(params, param_shardings))
+
     step_fn = make_train_step(model, optimizer, schedule, int(_cfg(config.train, "accum_steps", 1)))
-    return Setup(model, model_config, mesh, optimizer, schedule, abstract_state, shardings,
-                 jax.jit(fresh, out_shardings=shardings), jit_train_step(step_fn, mesh, shardings))
+    return Setup(model, model_config, mesh, optimizer, schedule, abstract_state, shardings, fresh,
+                 jit_train_step(step_fn, mesh, shardings))
 
 
 def data_config(config):
