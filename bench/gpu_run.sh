@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
 # The GPU benchmarks, as one `device` call each (10 minutes at most), results under $OUT.
 #
-#   bash bench/gpu_run.sh latency # issue 7 latency/throughput (JAX + PyTorch eager), 3 configs x batch 1/8/64
+#   bash bench/gpu_run.sh latency # issue 7 latency/throughput (JAX + PyTorch eager), configs x batch 1/8/64
+#                                 # (CONFIGS=semanticvla,semanticvla_lite by default; each JAX (config, batch)
+#                                 # compiles in 35-50 s on an H100, so a call holds about two configs; then
+#                                 # CONFIGS=openvla_oft in a second call)
 #   bash bench/gpu_run.sh train   # issue 5 train step: JAX full pipeline and LLM alone, each with its PEFT reference
 #   bash bench/gpu_run.sh sim     # issue 6 MJX env-steps/s at 64/512/2048 worlds, default vs fast solver
 #
@@ -9,7 +12,9 @@
 #   mkdir -p .gpu_site && cp -r .venv/lib/python3.11/site-packages/{ml_collections,absl} .gpu_site/
 #   for the sim part also: a scene cache entry and the MuJoCo wheels (../shared/gpu/wheels.sh):
 #     mkdir -p .gpu_scene && cp -r ~/.cache/svla_jax/sim/spatial/00 .gpu_scene/ && xz .gpu_scene/00/model.mjb
-#     ../shared/gpu/wheels.sh mujoco==3.17.0 mujoco-mjx==3.17.0 warp-lang==1.18.0
+#     ../shared/gpu/wheels.sh mujoco==3.17.0 mujoco-mjx==3.17.0 warp-lang==1.18.0 trimesh==5.2.4
+#     (mujoco.mjx imports trimesh; the machine has none). The scene (45 MiB) fits no call beside a
+#     48 MiB wheel folder under the 64 MiB limit: send it with .gpu_site alone or with the 34 MiB one.
 #   send each .whl/cN in its own call (`mkdir -p /root/whl && cp .whl/cN/* /root/whl/`), then run
 #   `bash .whl/install.sh && bash bench/gpu_run.sh sim` with carry [.gpu_site, .gpu_scene, .whl/install.sh].
 #   `bash bench/gpu_run.sh sim-warm` (after install.sh) compiles the warp kernels in the background
@@ -24,7 +29,8 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu
 part=${1:-latency}
 case "$part" in
   latency)  # XLA's default attention (measured 2026-12-15), then semanticvla at batch 1 with cuDNN attention
-    timeout 420 python -m bench.latency --torch --batches 1,8,64 --runs 50 \
+    timeout 420 python -m bench.latency --torch --configs "${CONFIGS:-semanticvla,semanticvla_lite}" \
+      --batches 1,8,64 --runs 50 \
       --out "$OUT/latency.jsonl" > "$OUT/latency.log" 2>&1
     echo "latency exit $?" >> "$OUT/status.txt"
     timeout 120 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn --batches 1 --runs 50 \
