@@ -14,7 +14,7 @@
 #     mkdir -p .gpu_scene && cp -r ~/.cache/svla_jax/sim/spatial/00 .gpu_scene/ && xz .gpu_scene/00/model.mjb
 #     ../shared/gpu/wheels.sh mujoco==3.17.0 mujoco-mjx==3.17.0 warp-lang==1.18.0 trimesh==5.2.4
 #     (mujoco.mjx imports trimesh; the machine has none). The scene (45 MiB) fits no call beside a
-#     48 MiB wheel folder under the 64 MiB limit: send it with .gpu_site alone or with the 34 MiB one.
+#     wheel folder (34-48 MiB) under the 64 MiB limit: send it in a call of its own (with .gpu_site).
 #   send each .whl/cN in its own call (`mkdir -p /root/whl && cp .whl/cN/* /root/whl/`), then run
 #   `bash .whl/install.sh && bash bench/gpu_run.sh sim` with carry [.gpu_site, .gpu_scene, .whl/install.sh].
 #   `bash bench/gpu_run.sh sim-warm` (after install.sh) compiles the warp kernels in the background
