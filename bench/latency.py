@@ -122,18 +122,14 @@ def bench_torch(name: str, batches: list[int], runs: int, prompt_len: int, out, 
     import transformers
 
     sys.path.insert(0, ROOT)
-    from bench.torch_reference import TorchPipeline
+    from bench.torch_reference import TorchPipeline, build_bf16
     from svla_jax.config_loader import load_config
     from svla_jax.models import SemanticVLAConfig
 
     config = load_config(_config_path(name), [f"prompt_len={prompt_len}"])
     c = SemanticVLAConfig.from_dict(config.model)
     device = torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    previous = torch.get_default_dtype()
-    torch.set_default_dtype(torch.bfloat16)
-    with device:
-        pipeline = TorchPipeline(c, full_size).eval()
-    torch.set_default_dtype(previous)
+    pipeline = build_bf16(lambda: TorchPipeline(c, full_size).eval(), device)
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
     for batch_size in batches:
         inputs = pipeline.example_inputs(batch_size, prompt_len, device)

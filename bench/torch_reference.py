@@ -24,11 +24,23 @@ LORA_TARGET_MODULES = (r"(dino|siglip)\.blocks\.\d+\.(attn\.qkv|attn\.proj|mlp\.
 def _tower(timm_name: str, vit, full_size: bool) -> nn.Module:
     import timm
 
-    dims = {} if full_size else dict(img_size=vit.image_size, patch_size=vit.patch_size, embed_dim=vit.width,
-                                     depth=vit.depth, num_heads=vit.num_heads, mlp_ratio=vit.mlp_dim / vit.width)
-    if full_size:
-        dims["img_size"] = vit.image_size
+    dims = dict(img_size=vit.image_size)
+    if not full_size:
+        dims.update(patch_size=vit.patch_size, embed_dim=vit.width, depth=vit.depth, num_heads=vit.num_heads,
+                    mlp_ratio=vit.mlp_dim / vit.width)
     return timm.create_model(timm_name, pretrained=False, num_classes=0, **dims)
+
+
+def build_bf16(make, device):
+    """make() under bf16 default dtype on `device` (parameters created there, in bf16), seed 0."""
+    torch.manual_seed(0)
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(torch.bfloat16)
+    try:
+        with torch.device(device):
+            return make()
+    finally:
+        torch.set_default_dtype(previous)
 
 
 def hf_llama(llm) -> nn.Module:

@@ -189,7 +189,7 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
     )
 
 
-def _time_torch_steps(model, loss_of, steps: int, device: str) -> dict:
+def _time_torch_steps(model, loss_of, batch_size: int, steps: int, device: str) -> dict:
     """AdamW (lr 5e-4) on model's trainable parameters, bf16 autocast; loss_of(model) -> scalar loss.
     3 warm-up steps, then `steps` timed ones -> the shared result fields."""
     import torch
@@ -217,7 +217,8 @@ def _time_torch_steps(model, loss_of, steps: int, device: str) -> dict:
     return dict(
         device=torch.cuda.get_device_name() if device == "cuda" else "cpu", torch=torch.__version__,
         params_trainable=int(sum(p.numel() for p in trainable)),
-        step_ms=round(1e3 * step_s, 2), step_ms_all=[round(1e3 * t, 2) for t in times], step_s=step_s,
+        batch=batch_size, step_ms=round(1e3 * step_s, 2), step_ms_all=[round(1e3 * t, 2) for t in times],
+        samples_per_s=round(batch_size / step_s, 2),
         peak_memory_gib=round(torch.cuda.max_memory_allocated() / 2**30, 2) if device == "cuda" else None,
         loss=float(holder["loss"].detach()),
     )
@@ -227,7 +228,7 @@ def bench_torch(batch_size: int, steps: int, tiny: bool) -> dict:
     import torch
     from peft import LoraConfig, get_peft_model
 
-    from bench.torch_reference import hf_llama
+    from bench.torch_reference import build_bf16, hf_llama
 
     cfg = model_config(tiny)
     llm = cfg.llm
@@ -235,12 +236,7 @@ def bench_torch(batch_size: int, steps: int, tiny: bool) -> dict:
     seq_len = cfg.seq_len(prompt_len)
     start = cfg.action_start(prompt_len)
     device = "cuda" if torch.cuda.is_available() else "cpu"
-    torch.manual_seed(0)
-    previous = torch.get_default_dtype()
-    torch.set_default_dtype(torch.bfloat16)
-    with torch.device(device):
-        model = hf_llama(llm)
-    torch.set_default_dtype(previous)
+    model = build_bf16(lambda: hf_llama(llm), device)
     model = get_peft_model(model, LoraConfig(r=64, lora_alpha=128, lora_dropout=0.0, target_modules="all-linear"))
     model.train()
     ids = torch.randint(3, llm.vocab_size, (batch_size, seq_len), device=device)
@@ -250,10 +246,7 @@ def bench_torch(batch_size: int, steps: int, tiny: bool) -> dict:
         hidden = model(input_ids=ids).last_hidden_state
         return (hidden[:, start:start + cfg.num_action_tokens].float() - target).abs().mean()
 
-    timing = _time_torch_steps(model, loss_of, steps, device)
-    step_s = timing.pop("step_s")
-    return dict(which="torch", batch=batch_size, llm_seq_len=seq_len, samples_per_s=round(batch_size / step_s, 2),
-                **timing)
+    return dict(which="torch", llm_seq_len=seq_len, **_time_torch_steps(model, loss_of, batch_size, steps, device))
 
 
 def bench_torch_full(batch_size: int, steps: int, tiny: bool) -> dict:
@@ -262,16 +255,11 @@ def bench_torch_full(batch_size: int, steps: int, tiny: bool) -> dict:
     masters), bf16 autocast, torch.optim.AdamW, L1 loss on the heads' outputs."""
     import torch
 
-    from bench.torch_reference import TorchPipeline, add_lora
+    from bench.torch_reference import TorchPipeline, add_lora, build_bf16
 
     cfg = model_config(tiny)
     device = "cuda" if torch.cuda.is_available() else "cpu"
-    torch.manual_seed(0)
-    previous = torch.get_default_dtype()
-    torch.set_default_dtype(torch.bfloat16)
-    with torch.device(device):
-        pipeline = TorchPipeline(cfg, full_size=not tiny)
-    torch.set_default_dtype(previous)
+    pipeline = build_bf16(lambda: TorchPipeline(cfg, full_size=not tiny), device)
     pipeline.projector.float()
     pipeline.heads.float()
     model = add_lora(pipeline, cfg.lora.rank, cfg.lora.alpha)
@@ -279,11 +267,9 @@ def bench_torch_full(batch_size: int, steps: int, tiny: bool) -> dict:
     prompt_len = TINY_PROMPT_LEN if tiny else PROMPT_LEN
     inputs = pipeline.example_inputs(batch_size, prompt_len, device)
     timing = _time_torch_steps(model, lambda model: sum(out.float().abs().mean() for out in model(*inputs)),
-                               steps, device)
-    step_s = timing.pop("step_s")
-    return dict(which="torch_full", batch=batch_size, llm_seq_len=cfg.seq_len(prompt_len),
-                params_total=int(sum(p.numel() for p in model.parameters())),
-                samples_per_s=round(batch_size / step_s, 2), **timing)
+                               batch_size, steps, device)
+    return dict(which="torch_full", llm_seq_len=cfg.seq_len(prompt_len),
+                params_total=int(sum(p.numel() for p in model.parameters())), **timing)
 
 
 def main(argv=None) -> int:
@@ -327,16 +313,10 @@ def main(argv=None) -> int:
         summary[which] = json.loads(file.read_text()) if ok and file.exists() else dict(error=tail)
         summary[which]["wall_s"] = round(time.time() - started, 1)
         print(which, json.dumps(summary[which])[:2000], flush=True)
-    if "jax" in summary and "torch" in summary and "samples_per_s" in summary["jax"] and "samples_per_s" in summary["torch"]:
-        summary["speedup_jax_vs_torch"] = round(summary["jax"]["samples_per_s"] / summary["torch"]["samples_per_s"], 3)
-    if "jax" in summary and "torch_full" in summary and "samples_per_s" in summary["jax"] \
-            and "samples_per_s" in summary["torch_full"]:
-        summary["speedup_jax_vs_torch_full"] = round(
-            summary["jax"]["samples_per_s"] / summary["torch_full"]["samples_per_s"], 3)
-    if "jax_llm" in summary and "torch" in summary and "samples_per_s" in summary["jax_llm"] \
-            and "samples_per_s" in summary["torch"]:
-        summary["speedup_jax_llm_vs_torch"] = round(
-            summary["jax_llm"]["samples_per_s"] / summary["torch"]["samples_per_s"], 3)
+    for ours, reference in (("jax", "torch"), ("jax", "torch_full"), ("jax_llm", "torch")):
+        if "samples_per_s" in summary.get(ours, {}) and "samples_per_s" in summary.get(reference, {}):
+            summary[f"speedup_{ours}_vs_{reference}"] = round(
+                summary[ours]["samples_per_s"] / summary[reference]["samples_per_s"], 3)
     (out / "summary.json").write_text(json.dumps(summary, indent=1))
     return 0
 
