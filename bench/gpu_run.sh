@@ -27,6 +27,9 @@ export PYTHONPATH="$PWD:$PWD/.gpu_site:/tmp/site:${PYTHONPATH:-}"
 export HF_HUB_OFFLINE=1 TF_CPP_MIN_LOG_LEVEL=2 XLA_PYTHON_CLIENT_MEM_FRACTION=0.9
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.csv" 2>&1
 part=${1:-latency}
+# the scene travels once (its own call) and is kept outside the checkout, which each call replaces
+SCENE=${SCENE:-/root/scene/00}
+if [ -d .gpu_scene/00 ] && [ ! -d "$SCENE" ]; then mkdir -p "$(dirname "$SCENE")" && cp -r .gpu_scene/00 "$SCENE"; fi
 case "$part" in
   latency)  # XLA's default attention (measured 2026-12-15), then semanticvla at batch 1 with cuDNN attention
     timeout 420 python -m bench.latency --torch --configs "${CONFIGS:-semanticvla,semanticvla_lite}" \
@@ -37,7 +40,8 @@ case "$part" in
       --out "$OUT/latency.jsonl" > "$OUT/latency_cudnn.log" 2>&1
     echo "latency cudnn exit $?" >> "$OUT/status.txt"
     ;;
-  train)
+  train)  # 0.8: leaves room for a sim-warm process started beside it
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=0.8
     timeout 560 python -m bench.train_step --which jax,torch_full,jax_llm,torch --batch 16 --steps 10 \
       --timeout 250 --out "$OUT" > "$OUT/train_step.log" 2>&1
     echo "train_step exit $?" >> "$OUT/status.txt"
@@ -45,14 +49,14 @@ case "$part" in
   sim-warm)  # compile MJX-warp's kernels (~250 s on a fresh machine, CPU-bound) into ~/.cache/warp in the
     # background (a new process session outlives the call), while another part measures; no GPU preallocation
     export MUJOCO_GL=egl XLA_PYTHON_CLIENT_PREALLOCATE=false XLA_PYTHON_CLIENT_MEM_FRACTION=0.1
-    setsid nohup python -m bench.sim_speed --scene-dir .gpu_scene/00 --worlds 64 --image-size 128 --steps 2 \
+    setsid nohup python -m bench.sim_speed --scene-dir "$SCENE" --worlds 64 --image-size 128 --steps 2 \
       --solver default,fast --physics-only --out /root/sim_warm.json > /root/sim_warm.log 2>&1 < /dev/null &
     echo "sim-warm started" >> "$OUT/status.txt"
     ;;
   sim)
     [ -e /root/sim_warm.log ] && cp /root/sim_warm.log /root/sim_warm.json "$OUT/" 2>/dev/null
     export MUJOCO_GL=egl
-    timeout 560 python -m bench.sim_speed --scene-dir .gpu_scene/00 --worlds 64,512,2048 --image-size 128 \
+    timeout 560 python -m bench.sim_speed --scene-dir "$SCENE" --worlds 64,512,2048 --image-size 128 \
       --steps 10 --substep split --solver default,fast --physics-only --out "$OUT/sim_speed.json" > "$OUT/sim_speed.log" 2>&1
     echo "sim_speed exit $?" >> "$OUT/status.txt"
     ;;

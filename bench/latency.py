@@ -2,6 +2,7 @@
 
     python -m bench.latency [--configs semanticvla,semanticvla_lite,openvla_oft] [--batches 1,8,64]
                             [--runs 50] [--prompt-len 24] [--attention-impl cudnn] [--int8] [--torch]
+                            [--profile TRACE_DIR]
                             [--out results.json]
 
 Random weights in bf16, two 224 px images, K=8. Latency is the median of `--runs` synchronised
@@ -62,7 +63,7 @@ def random_bf16_params(model, model_config, prompt_len: int, text_len: int):
 
 
 def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attention_impl: str | None, out,
-              int8: bool = False):
+              int8: bool = False, profile: str | None = None):
     import jax
     import jax.numpy as jnp
 
@@ -105,6 +106,10 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
         compile_seconds = time.time() - start
         print(f"[{name}] batch {batch_size} compiled in {compile_seconds:.1f} s", file=sys.stderr, flush=True)
         seconds = _median_seconds(lambda: jax.block_until_ready(compiled(params, batch)), runs)
+        if profile:  # a few more calls under the profiler: python -m bench.profile_summary reads it
+            with jax.profiler.trace(os.path.join(profile, f"{name.replace(':', '_')}_b{batch_size}")):
+                for _ in range(5):
+                    jax.block_until_ready(compiled(params, batch))
         _emit(dict(framework="jax", config=name, batch=batch_size, latency_ms=round(seconds * 1e3, 3),
                    actions_per_s=round(batch_size * model_config.action_chunk / seconds, 1),
                    llm_seq_len=model_config.seq_len(prompt_len), compile_s=round(compile_seconds, 1),
@@ -155,6 +160,8 @@ def main(argv=None):
     parser.add_argument("--attention-impl", default=None, choices=[None, "xla", "cudnn"])
     parser.add_argument("--torch", action="store_true", help="also measure the PyTorch eager reference")
     parser.add_argument("--int8", action="store_true", help="weight-only int8 (reports its action error vs bf16)")
+    parser.add_argument("--profile", help="JAX: also write a profiler trace per (config, batch) under this "
+                        "directory (summarise it with python -m bench.profile_summary)")
     parser.add_argument("--part", choices=["jax", "torch"], default=None, help=argparse.SUPPRESS)
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
@@ -162,7 +169,8 @@ def main(argv=None):
     names = args.configs.split(",")
     if args.part == "jax":
         for name in names:
-            bench_jax(name, batches, args.runs, args.prompt_len, args.attention_impl, args.out, args.int8)
+            bench_jax(name, batches, args.runs, args.prompt_len, args.attention_impl, args.out, args.int8,
+                      args.profile)
         return
     if args.part == "torch":
         for name in names:
@@ -174,6 +182,7 @@ def main(argv=None):
     common += ["--out", args.out] if args.out else []
     jax_args = ["--attention-impl", args.attention_impl] if args.attention_impl else []
     jax_args += ["--int8"] if args.int8 else []
+    jax_args += ["--profile", args.profile] if args.profile else []
     for name in names:
         run = lambda part, extra: subprocess.run([sys.executable, "-m", "bench.latency", "--part", part,
                                                   "--configs", name, *common, *extra], cwd=ROOT, check=True)

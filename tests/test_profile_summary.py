@@ -1,0 +1,58 @@
+"""bench.profile_summary on a hand-built XPlane: counts, kernel time and busy time (interval union)."""
+import numpy as np
+import pytest
+
+xplane_pb2 = pytest.importorskip("tensorflow.tsl.profiler.protobuf.xplane_pb2")
+
+from bench.profile_summary import kind_of, summarise
+
+
+def _line(plane, name, events, metadata):
+    line = plane.lines.add(name=name, timestamp_ns=1000)
+    for kernel, start_us, length_us in events:
+        if kernel not in metadata:
+            metadata[kernel] = len(metadata) + 1
+            plane.event_metadata[metadata[kernel]].id = metadata[kernel]
+            plane.event_metadata[metadata[kernel]].name = kernel
+        line.events.add(metadata_id=metadata[kernel], offset_ps=int(start_us * 1e6), duration_ps=int(length_us * 1e6))
+
+
+def test_summary_of_two_executions(tmp_path):
+    rng = np.random.default_rng(0)
+    space = xplane_pb2.XSpace()
+    plane = space.planes.add(name="/device:GPU:0")
+    metadata = {}
+    _line(plane, "XLA Modules", [("jit_forward", 0, 100), ("jit_forward", 200, 100)], metadata)
+    names = ["sm90_xmma_gemm_bf16", "loop_add_fusion", "cudnn_fmha_fwd"]
+    kernels = [(names[i % 3], float(t), float(d)) for i, (t, d) in
+               enumerate(zip(np.sort(rng.uniform(0, 290, 40)), rng.uniform(0.5, 9, 40)))]
+    half = len(kernels) // 2  # two streams, overlapping in time
+    _line(plane, "Stream #1(compute)", kernels[:half], metadata)
+    _line(plane, "Stream #2(compute)", kernels[half:], metadata)
+    space.planes.add(name="/host:CPU")
+    (tmp_path / "t" / "host.xplane.pb").parent.mkdir()
+    (tmp_path / "t" / "host.xplane.pb").write_bytes(space.SerializeToString())
+
+    [s] = summarise(str(tmp_path))
+    covered = np.zeros(300_000, bool)  # 1 ns grid
+    for _, start, length in kernels:
+        covered[int(round(start * 1e3)):int(round((start + length) * 1e3))] = True
+    assert s["executions"] == 2 and s["kernels_per_execution"] == 20
+    assert s["span_ms_per_execution"] == pytest.approx(0.1, abs=1e-6)
+    assert s["kernel_ms_per_execution"] == pytest.approx(sum(k[2] for k in kernels) / 2e3, abs=1e-3)
+    assert s["busy_ms_per_execution"] == pytest.approx(covered.sum() / 2e6, abs=2e-3)
+    assert s["busy_ms_per_execution"] < s["kernel_ms_per_execution"]  # the streams overlap
+    assert set(s["by_kind"]) == {"gemm", "fusion/other", "attention"}
+    assert sum(k["calls_per_execution"] for k in s["top_kernels"]) == 20
+
+
+def test_kinds():
+    assert kind_of("sm90_xmma_gemm_bf16bf16_bf16f32") == "gemm"
+    assert kind_of("cutlass_80_tensorop_s16816gemm") == "gemm"
+    assert kind_of("loop_multiply_fusion_3") == "fusion/other"
+    assert kind_of("cudnn_generated_fort_native_sdpa") == "attention"
+
+
+def test_no_trace_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no \\*.xplane.pb"):
+        summarise(str(tmp_path))
