@@ -10,15 +10,17 @@
 #
 # Prepare on the development machine first (all git-ignored; name them in the call's `carry`):
 #   mkdir -p .gpu_site && cp -r .venv/lib/python3.11/site-packages/{ml_collections,absl} .gpu_site/
-#   for the sim part also: a scene cache entry and the MuJoCo wheels (../shared/gpu/wheels.sh):
-#     mkdir -p .gpu_scene && cp -r ~/.cache/svla_jax/sim/spatial/00 .gpu_scene/ && xz .gpu_scene/00/model.mjb
+#   for the sim part also the MuJoCo wheels (../shared/gpu/wheels.sh; mujoco.mjx imports trimesh, which
+#   the machine lacks) and a scene cache entry:
 #     ../shared/gpu/wheels.sh mujoco==3.17.0 mujoco-mjx==3.17.0 warp-lang==1.18.0 trimesh==5.2.4
-#     (mujoco.mjx imports trimesh; the machine has none). The scene (45 MiB) fits no call beside a
-#     wheel folder (34-48 MiB) under the 64 MiB limit: send it in a call of its own (with .gpu_site).
-#   send each .whl/cN in its own call (`mkdir -p /root/whl && cp .whl/cN/* /root/whl/`), then run
-#   `bash .whl/install.sh && bash bench/gpu_run.sh sim` with carry [.gpu_site, .gpu_scene, .whl/install.sh].
-#   `bash bench/gpu_run.sh sim-warm` (after install.sh) compiles the warp kernels in the background
-#   while the `train` part runs in the same call, so the `sim` call after it starts warm.
+#     cp -r ~/.cache/svla_jax/sim/spatial/00 /tmp/scene && xz /tmp/scene/model.mjb   (256 -> 45 MiB)
+#   Every call carries at most 64 MiB, so the scene's model.mjb.xz travels in four parts beside the
+#   wheel folders (.whl/cN/scene.mjb.xz.part.a[a-d], 10-13 MiB each; meta.json and init_states.npy in
+#   .whl/c4/scene/), 46-59 MiB a call. Send .whl/c1..c3 one call each (`mkdir -p /root/whl && cp -r
+#   .whl/cN/* /root/whl/`), then with carry [.whl/c4, .gpu_site]:
+#   `cp -r .whl/c4/* /root/whl/ && bash bench/gpu_install.sh && bash bench/gpu_run.sh sim-warm && bash bench/gpu_run.sh train`
+#   (gpu_install.sh installs into /tmp/site and rebuilds the scene in /root/scene/00; sim-warm compiles
+#   MJX-warp's kernels in the background while `train` measures), then `bash bench/gpu_run.sh sim`.
 # Every benchmark appends JSON lines as it measures, so a part cut off by its timeout keeps what it had.
 set -uo pipefail
 OUT=${OUT:-/tmp/gpu_out}
@@ -42,8 +44,8 @@ case "$part" in
     ;;
   train)  # 0.8: leaves room for a sim-warm process started beside it
     export XLA_PYTHON_CLIENT_MEM_FRACTION=0.8
-    timeout 560 python -m bench.train_step --which jax,torch_full,jax_llm,torch --batch 16 --steps 10 \
-      --timeout 250 --out "$OUT" > "$OUT/train_step.log" 2>&1
+    timeout 530 python -m bench.train_step --which jax,torch_full,jax_llm,torch --batch 16 --steps 10 \
+      --timeout 240 --out "$OUT" > "$OUT/train_step.log" 2>&1
     echo "train_step exit $?" >> "$OUT/status.txt"
     ;;
   sim-warm)  # compile MJX-warp's kernels (~250 s on a fresh machine, CPU-bound) into ~/.cache/warp in the
@@ -56,7 +58,7 @@ case "$part" in
   sim)
     [ -e /root/sim_warm.log ] && cp /root/sim_warm.log /root/sim_warm.json "$OUT/" 2>/dev/null
     export MUJOCO_GL=egl
-    timeout 560 python -m bench.sim_speed --scene-dir "$SCENE" --worlds 64,512,2048 --image-size 128 \
+    timeout 560 python -m bench.sim_speed --scene-dir "$SCENE" --worlds 2048,512,64 --image-size 128 \
       --steps 10 --substep split --solver default,fast --physics-only --out "$OUT/sim_speed.json" > "$OUT/sim_speed.log" 2>&1
     echo "sim_speed exit $?" >> "$OUT/status.txt"
     ;;
