@@ -5,6 +5,7 @@
 #                                 # (CONFIGS=semanticvla,semanticvla_lite by default; each JAX (config, batch)
 #                                 # compiles in 35-50 s on an H100, so a call holds about two configs; then
 #                                 # CONFIGS=openvla_oft in a second call)
+#   bash bench/gpu_run.sh latency-probe  # issue 7 batch 1 with CUDA graphs on / off, profiles (about 2 x 60 s)
 #   bash bench/gpu_run.sh train   # issue 5 train step: JAX full pipeline and LLM alone, each with its PEFT reference
 #   bash bench/gpu_run.sh sim     # issue 6 MJX env-steps/s at 64/512/2048 worlds, default vs fast solver
 #
@@ -42,6 +43,17 @@ case "$part" in
       --out "$OUT/latency.jsonl" > "$OUT/latency_cudnn.log" 2>&1
     echo "latency cudnn exit $?" >> "$OUT/status.txt"
     ;;
+  latency-probe)  # semanticvla batch 1: XLA's command buffers (CUDA graphs) on vs off, each with a profile
+    # (docs/BENCHMARKS.md, "Batch 1 on an H200"); summarise here: python -m bench.profile_summary DIR --calls 5
+    for mode in default off; do
+      flags=""; [ "$mode" = off ] && flags="--xla_gpu_enable_command_buffer="
+      XLA_FLAGS="$flags" timeout 120 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn \
+        --batches 1 --runs 50 --profile "/root/prof_$mode" --out "$OUT/latency_probe.jsonl" > "$OUT/latency_$mode.log" 2>&1
+      echo "latency-probe $mode exit $?" >> "$OUT/status.txt"
+      # the trace's own folders nest too deep to come back: one flat copy
+      find "/root/prof_$mode" -name '*.xplane.pb' -exec cp {} "$OUT/semanticvla_b1_cmdbuf_$mode.xplane.pb" \;
+    done
+    ;;
   train)  # 0.8: leaves room for a sim-warm process started beside it
     export XLA_PYTHON_CLIENT_MEM_FRACTION=0.8
     timeout 530 python -m bench.train_step --which jax,torch_full,jax_llm,torch --batch 16 --steps 10 \
@@ -62,7 +74,7 @@ case "$part" in
       --steps 10 --substep split --solver default,fast --physics-only --out "$OUT/sim_speed.json" > "$OUT/sim_speed.log" 2>&1
     echo "sim_speed exit $?" >> "$OUT/status.txt"
     ;;
-  *) echo "usage: bash bench/gpu_run.sh {latency|train|sim-warm|sim}" >&2; exit 2 ;;
+  *) echo "usage: bash bench/gpu_run.sh {latency|latency-probe|train|sim-warm|sim}" >&2; exit 2 ;;
 esac
 tail -n 5 "$OUT"/*.log
 cat "$OUT/status.txt"

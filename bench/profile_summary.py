@@ -3,11 +3,12 @@
     python -m bench.profile_summary TRACE_DIR [--top 25] [--json out.json]
 
 Reads every `*.xplane.pb` under TRACE_DIR (bench.latency `--profile DIR` writes one) and, for each
-GPU plane, reports over its kernel streams: how many program executions the trace holds (the
-"XLA Modules" line), kernels per execution, the summed kernel time and the busy time (union of
-kernel intervals) per execution against the wall span of an execution, so that idle gaps (launch
-overhead, host syncs) show as span - busy. Kernels are grouped by kind (GEMM, attention, other
-fusions, copies) and the top ones by total time are listed.
+GPU plane, reports per call (program execution; `--calls`, as the trace may not say): kernels, the
+summed kernel time, the busy time (union of kernel intervals), how many CUDA graphs (XLA command
+buffers) ran and how many kernels ran outside them, and the host time inside PjRt's Execute. The
+kernel stream is cut into segments wherever the GPU sat idle for over --gap-us, so an idle gap inside
+a call (a CUDA-graph update on the host, a host sync) shows as a segment boundary. Kernels are
+grouped by kind (GEMM, attention, other fusions, copies) and the top ones by total time are listed.
 
 The XPlane protobuf comes from tensorflow (`tensorflow.tsl.profiler.protobuf.xplane_pb2`), which the
 development install has and the GPU machine lacks: fetch the trace and summarise it here.
@@ -22,7 +23,7 @@ import re
 import sys
 
 KINDS = (  # first match wins; names as cuBLAS / CUTLASS / cuDNN / XLA emit them
-    ("gemm", re.compile(r"gemm|cutlass|xmma|sm\d+_.*(?:tensorop|_s\d+)|cublas|triton_gemm|__triton_gemm", re.I)),
+    ("gemm", re.compile(r"gemm|cutlass|xmma|nvjet|sm\d+_.*(?:tensorop|_s\d+)|cublas|triton_gemm", re.I)),
     ("attention", re.compile(r"fmha|flash|cudnn|attention|softmax", re.I)),
     ("copy", re.compile(r"memcpy|memset|copy", re.I)),
 )
@@ -44,44 +45,81 @@ def _busy_ps(intervals: list[tuple[int, int]]) -> int:
     return busy
 
 
-def summarise_plane(plane) -> dict | None:
+def _stats(plane, event) -> dict:
+    names = {key: meta.name for key, meta in plane.stat_metadata.items()}
+    value = lambda st: (plane.stat_metadata[st.ref_value].name if st.ref_value else
+                        st.str_value or st.int64_value or st.uint64_value or st.double_value)
+    return {names.get(st.metadata_id, "?"): value(st) for st in event.stats}
+
+
+def summarise_plane(plane, calls: int | None = None, gap_us: float = 200.0) -> dict | None:
+    """calls: how many program executions the trace holds (default: the 'XLA Modules' line's count,
+    else the number of idle-separated segments). Segments: runs of kernels with no idle gap over gap_us."""
     names = {key: meta.name for key, meta in plane.event_metadata.items()}
     kernels, modules = [], []
     for line in plane.lines:
         base = line.timestamp_ns * 1000
-        events = [(base + e.offset_ps, base + e.offset_ps + e.duration_ps, names.get(e.metadata_id, "?"))
-                  for e in line.events]
+        events = [(base + e.offset_ps, base + e.offset_ps + e.duration_ps, names.get(e.metadata_id, "?"),
+                   _stats(plane, e).get("cuda_graph_id")) for e in line.events]
         if line.name == "XLA Modules":
             modules += events
         elif line.name.startswith("Stream"):
             kernels += events
     if not kernels:
         return None
-    executions = max(len(modules), 1)
+    kernels.sort()
+    segments, current, current_end = [], [kernels[0]], kernels[0][1]
+    for kernel in kernels[1:]:
+        if kernel[0] - current_end > gap_us * 1e6:  # idle since every kernel so far ended
+            segments.append(current)
+            current = []
+        current.append(kernel)
+        current_end = max(current_end, kernel[1]) if len(current) > 1 else kernel[1]
+    segments.append(current)
+    seg_end = lambda seg: max(k[1] for k in seg)
+    calls = calls or len(modules) or len(segments)
     by_name = collections.defaultdict(lambda: [0, 0])
     by_kind = collections.defaultdict(lambda: [0, 0])
-    for start, stop, name in kernels:
+    for start, stop, name, _ in kernels:
         for table, key in ((by_name, name), (by_kind, kind_of(name))):
             table[key][0] += 1
             table[key][1] += stop - start
-    span_ps = sum(stop - start for start, stop, _ in modules) if modules else \
-        max(s for _, s, _ in kernels) - min(s for s, _, _ in kernels)
-    per_exec_ms = lambda ps: round(ps / executions / 1e9, 3)
+    per_call_ms = lambda ps: round(ps / calls / 1e9, 3)
+    span_ps = sum(seg_end(seg) - seg[0][0] for seg in segments)
     return dict(
-        plane=plane.name, executions=len(modules), module_names=sorted({n for _, _, n in modules})[:5],
-        kernels_per_execution=round(len(kernels) / executions, 1),
-        span_ms_per_execution=per_exec_ms(span_ps),
-        kernel_ms_per_execution=per_exec_ms(sum(stop - start for start, stop, _ in kernels)),
-        busy_ms_per_execution=per_exec_ms(_busy_ps([(s, e) for s, e, _ in kernels])),
-        by_kind={kind: dict(kernels_per_execution=round(count / executions, 1), ms_per_execution=per_exec_ms(ps))
+        plane=plane.name, calls=calls, module_names=sorted({n for _, _, n, _ in modules})[:5],
+        kernels_per_call=round(len(kernels) / calls, 1),
+        kernel_ms_per_call=per_call_ms(sum(stop - start for start, stop, _, _ in kernels)),
+        busy_ms_per_call=per_call_ms(_busy_ps([(s, e) for s, e, _, _ in kernels])),
+        segment_span_ms_per_call=per_call_ms(span_ps),
+        cuda_graphs_per_call=round(len({(i, k[3]) for i, seg in enumerate(segments) for k in seg
+                                         if k[3] is not None}) / calls, 1),
+        kernels_outside_cuda_graphs_per_call=round(sum(k[3] is None for k in kernels) / calls, 1),
+        segments=[dict(kernels=len(seg), span_ms=round((seg_end(seg) - seg[0][0]) / 1e9, 3),
+                       idle_before_ms=round((seg[0][0] - seg_end(segments[i - 1])) / 1e9, 3) if i else None,
+                       first_kernel=seg[0][2][:60])
+                  for i, seg in enumerate(segments)],
+        by_kind={kind: dict(kernels_per_call=round(count / calls, 1), ms_per_call=per_call_ms(ps))
                  for kind, (count, ps) in sorted(by_kind.items(), key=lambda kv: -kv[1][1])},
-        top_kernels=[dict(name=name[:120], kind=kind_of(name), calls_per_execution=round(count / executions, 1),
-                          ms_per_execution=per_exec_ms(ps), mean_us=round(ps / count / 1e6, 2))
+        top_kernels=[dict(name=name[:120], kind=kind_of(name), calls_per_call=round(count / calls, 1),
+                          ms_per_call=per_call_ms(ps), mean_us=round(ps / count / 1e6, 2))
                      for name, (count, ps) in sorted(by_name.items(), key=lambda kv: -kv[1][1])],
     )
 
 
-def summarise(trace_dir: str, plane_prefix: str = "/device:GPU") -> list[dict]:
+def host_execute_ms(space, calls: int) -> float | None:
+    """Host time per call inside PjRt's Execute (launching the program: kernels, CUDA-graph updates)."""
+    total = 0
+    for plane in space.planes:
+        if plane.name.startswith("/host:"):
+            names = {key: meta.name for key, meta in plane.event_metadata.items()}
+            total += sum(e.duration_ps for line in plane.lines for e in line.events
+                         if names.get(e.metadata_id, "").endswith("LoadedExecutable::Execute"))
+    return round(total / calls / 1e9, 3) if total else None
+
+
+def summarise(trace_dir: str, plane_prefix: str = "/device:GPU", calls: int | None = None,
+              gap_us: float = 200.0) -> list[dict]:
     from tensorflow.tsl.profiler.protobuf import xplane_pb2
 
     files = sorted(pathlib.Path(trace_dir).rglob("*.xplane.pb"))
@@ -92,8 +130,9 @@ def summarise(trace_dir: str, plane_prefix: str = "/device:GPU") -> list[dict]:
         space = xplane_pb2.XSpace.FromString(file.read_bytes())
         for plane in space.planes:
             if plane.name.startswith(plane_prefix):
-                summary = summarise_plane(plane)
+                summary = summarise_plane(plane, calls, gap_us)
                 if summary:
+                    summary["host_execute_ms_per_call"] = host_execute_ms(space, summary["calls"])
                     summaries.append(dict(file=str(file), **summary))
     return summaries
 
@@ -103,20 +142,28 @@ def main(argv=None) -> int:
     parser.add_argument("trace_dir")
     parser.add_argument("--top", type=int, default=25)
     parser.add_argument("--plane-prefix", default="/device:GPU")
+    parser.add_argument("--calls", type=int, help="program executions in the trace (bench.latency traces 5); "
+                        "default: the trace's 'XLA Modules' count, else its idle-separated segments")
+    parser.add_argument("--gap-us", type=float, default=200.0, help="idle time that separates segments")
     parser.add_argument("--json", help="also write the full summary here")
     args = parser.parse_args(argv)
-    summaries = summarise(args.trace_dir, args.plane_prefix)
+    summaries = summarise(args.trace_dir, args.plane_prefix, args.calls, args.gap_us)
     if not summaries:
         print(f"no kernel streams in planes starting with {args.plane_prefix!r}", file=sys.stderr)
         return 1
     for s in summaries:
-        print(f"{s['plane']}: {s['executions']} executions of {s['module_names']}")
-        print(f"  per execution: span {s['span_ms_per_execution']} ms, GPU busy {s['busy_ms_per_execution']} ms, "
-              f"kernel time {s['kernel_ms_per_execution']} ms, {s['kernels_per_execution']} kernels")
+        print(f"{s['plane']} ({s['file']}): {s['calls']} calls {s['module_names']}")
+        print(f"  per call: {s['kernels_per_call']} kernels, kernel time {s['kernel_ms_per_call']} ms, GPU busy "
+              f"{s['busy_ms_per_call']} ms, {s['cuda_graphs_per_call']} CUDA graphs, "
+              f"{s['kernels_outside_cuda_graphs_per_call']} kernels outside them; host Execute "
+              f"{s['host_execute_ms_per_call']} ms")
+        print("  segments (kernels / span ms / idle before ms / first kernel):")
+        for seg in s["segments"][:12]:
+            print(f"    {seg['kernels']:6d} {seg['span_ms']:8.3f} {seg['idle_before_ms']}  {seg['first_kernel']}")
         for kind, k in s["by_kind"].items():
-            print(f"  {kind:13s} {k['ms_per_execution']:8.3f} ms  {k['kernels_per_execution']:7.1f} kernels")
+            print(f"  {kind:13s} {k['ms_per_call']:8.3f} ms  {k['kernels_per_call']:7.1f} kernels")
         for k in s["top_kernels"][:args.top]:
-            print(f"  {k['ms_per_execution']:8.3f} ms {k['calls_per_execution']:6.1f}x {k['mean_us']:8.2f} us  "
+            print(f"  {k['ms_per_call']:8.3f} ms {k['calls_per_call']:6.1f}x {k['mean_us']:8.2f} us  "
                   f"[{k['kind']}] {k['name']}")
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(summaries, indent=1))

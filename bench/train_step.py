@@ -18,8 +18,9 @@ writes DIR/<which>.json plus DIR/summary.json:
            policy's LLM length; loss on the action placeholders' hidden states as in the policy
 
 Figures per measurement: step_ms (median of --steps timed steps after warm-up), samples_per_s,
-peak_memory_gib (device allocator peak), and for JAX: xla_tflops_per_step (XLA's cost analysis of
-the compiled step), mfu (= those FLOPs / step time / the chip's dense bf16 peak), compile_s.
+peak_memory_gib (device allocator peak), and for JAX: model_tflops_per_step (XLA's cost analysis of
+the lowered step: the FLOPs of the program as written), mfu (= those FLOPs / step time / the chip's
+dense bf16 peak), compile_s. `--flops-only` prints the FLOPs without weights or compiling (any machine).
 `--devices N --fsdp F` runs the JAX step over an (N / F, F) (data, fsdp) mesh with --batch per device
 (bench/train_scaling.py sweeps it for issue 8); XLA cost analysis then counts FLOPs per device.
 No tensorflow or ml_collections imports: the model config is built here (same values as
@@ -84,8 +85,13 @@ def _time_steps(run_step, steps: int, sync) -> list[float]:
     return times
 
 
+def _flops(cost) -> float:
+    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    return float(cost.get("flops", 0.0)) if cost else 0.0
+
+
 def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, devices: int = 1,
-              fsdp: int = 1) -> dict:
+              fsdp: int = 1, flops_only: bool = False) -> dict:
     """batch_size is per device: the global batch is batch_size * devices, over a (devices / fsdp, fsdp)
     ('data', 'fsdp') mesh of the first `devices` devices."""
     import jax
@@ -141,6 +147,17 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
     make_state = lambda params: create_state(params, mask, opt, frozen_dtype=jnp.bfloat16)
     abstract_state = jax.eval_shape(make_state, abstract_params)
     shardings = sharding.tree_shardings(abstract_state, mesh)
+    step = jit_train_step(step_fn, mesh, shardings)
+    from train.step import batch_sharding
+
+    batch = jax.device_put(batch, batch_sharding(mesh))  # placed once, as the data pipeline delivers it
+    lowered = step.lower(abstract_state, batch, key)
+    # FLOPs of the step as written (XLA's cost analysis of the lowered, unoptimised HLO: every dot counted at
+    # 2 FLOPs per multiply-add). The compiled program's own analysis misses the GEMMs XLA hands to cuBLAS
+    # as custom calls, so it undercounts on GPU (by ~20x for this step).
+    model_flops = _flops(lowered.cost_analysis())
+    if flops_only:
+        return dict(which=which, batch=batch_size, llm_seq_len=seq_len, model_tflops_per_step=round(model_flops / 1e12, 3))
     t0 = time.perf_counter()
     # random weights without compiling the model's initialiser (minutes at full size: bench/random_weights.py);
     # frozen leaves drawn directly in their bf16 storage dtype, trainable ones as fp32 masters
@@ -149,16 +166,10 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
     state = jax.jit(make_state, out_shardings=shardings, donate_argnums=0)(random_params(draw, key))
     jax.block_until_ready(state)
     init_s = time.perf_counter() - t0
-    step = jit_train_step(step_fn, mesh, shardings)
-    from train.step import batch_sharding
-
-    batch = jax.device_put(batch, batch_sharding(mesh))  # placed once, as the data pipeline delivers it
     t0 = time.perf_counter()
-    compiled = step.lower(abstract_state, batch, key).compile()
+    compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
-    cost = compiled.cost_analysis()
-    cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-    flops = float(cost.get("flops", 0.0)) if cost else 0.0
+    compiled_flops = _flops(compiled.cost_analysis())
     holder = {"state": state}
 
     def run():
@@ -182,8 +193,9 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
         remat=remat, params_total=int(n_total), params_trainable=int(n_trainable),
         step_ms=round(1e3 * step_s, 2), step_ms_all=[round(1e3 * t, 2) for t in times],
         samples_per_s=round(batch_size / step_s, 2), compile_s=round(compile_s, 1), init_s=round(init_s, 1),
-        xla_tflops_per_step=round(flops / 1e12, 3),
-        mfu=round(flops / step_s / peak, 4) if peak and flops else None,
+        model_tflops_per_step=round(model_flops / 1e12, 3), compiled_xla_tflops_per_step=round(compiled_flops / 1e12, 3),
+        model_tflops_per_s=round(model_flops / step_s / 1e12, 1),
+        mfu=round(model_flops / step_s / peak, 4) if peak and model_flops else None,
         peak_memory_gib=round(max(peaks) / 2**30, 2), peak_memory_gib_per_device=[round(b / 2**30, 2) for b in peaks],
         loss=float(holder["metrics"]["loss"]),
     )
@@ -282,6 +294,7 @@ def main(argv=None) -> int:
     parser.add_argument("--remat", action="store_true", help="rematerialise each LLM layer")
     parser.add_argument("--devices", type=int, default=1, help="JAX: devices in the mesh (--batch is per device)")
     parser.add_argument("--fsdp", type=int, default=1, help="JAX: size of the mesh's fsdp axis")
+    parser.add_argument("--flops-only", action="store_true", help="JAX: only the step's FLOPs (lowered, no weights)")
     parser.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one measurement in this process
     parser.add_argument("--timeout", type=int, default=400, help="seconds per measurement")
     args = parser.parse_args(argv)
@@ -293,7 +306,8 @@ def main(argv=None) -> int:
         elif args.one == "torch_full":
             result = bench_torch_full(args.batch, args.steps, args.tiny)
         else:
-            result = bench_jax(args.one, args.batch, args.steps, args.tiny, args.remat, args.devices, args.fsdp)
+            result = bench_jax(args.one, args.batch, args.steps, args.tiny, args.remat, args.devices, args.fsdp,
+                               args.flops_only)
         (out / f"{args.one}.json").write_text(json.dumps(result, indent=1))
         print(json.dumps(result), flush=True)
         return 0
@@ -301,7 +315,7 @@ def main(argv=None) -> int:
     for which in args.which.split(","):
         command = [sys.executable, "-m", "bench.train_step", "--one", which, "--out", str(out), "--batch",
                    str(args.batch), "--steps", str(args.steps)] + (["--tiny"] if args.tiny else []) \
-            + (["--remat"] if args.remat else []) + ["--devices", str(args.devices), "--fsdp", str(args.fsdp)]
+            + (["--remat"] if args.remat else []) + (["--flops-only"] if args.flops_only else []) + ["--devices", str(args.devices), "--fsdp", str(args.fsdp)]
         started = time.time()
         try:
             proc = subprocess.run(command, capture_output=True, text=True, timeout=args.timeout, env=dict(os.environ))

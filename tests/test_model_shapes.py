@@ -109,3 +109,28 @@ def test_policy_rejects_bad_batches():
     bad = dict(batch, proprio=batch["proprio"][:, :5])
     with pytest.raises(ValueError, match="proprio"):
         model.apply({"params": params}, bad)
+
+
+def test_patch_embed_is_the_strided_convolution():
+    """PatchEmbed (reshape + one GEMM) against a NumPy loop over patches and against lax's strided conv,
+    with the kernel laid out as nn.Conv's [p, p, C, D] (what the porting tables fill)."""
+    import flax.linen as nn
+    import numpy as np
+
+    from svla_jax.models.vit import PatchEmbed
+
+    p, width = 7, 12
+    pixels = jax.random.normal(jax.random.PRNGKey(0), (2, 21, 14, 3))
+    module = PatchEmbed(p, width)
+    params = module.init(jax.random.PRNGKey(1), pixels)["params"]
+    params = jax.tree.map(lambda x: x + jax.random.normal(jax.random.PRNGKey(2), x.shape), params)  # non-zero bias
+    assert jax.tree.map(jnp.shape, params) == {"proj": {"kernel": (p, p, 3, width), "bias": (width,)}}
+    out = np.asarray(module.apply({"params": params}, pixels))
+    kernel, bias, x = np.asarray(params["proj"]["kernel"]), np.asarray(params["proj"]["bias"]), np.asarray(pixels)
+    expected = np.stack([np.stack([np.einsum("pqc,pqcd->d", x[b, i * p:(i + 1) * p, j * p:(j + 1) * p], kernel) + bias
+                                   for i in range(3) for j in range(2)]) for b in range(2)])
+    np.testing.assert_allclose(out, expected, rtol=1e-5, atol=1e-5)
+    conv = nn.Conv(width, (p, p), strides=p, padding="VALID").apply({"params": params["proj"]}, pixels)
+    np.testing.assert_allclose(out, np.asarray(conv).reshape(2, -1, width), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="not a multiple of patch_size 7"):
+        module.apply({"params": params}, pixels[:, :20])

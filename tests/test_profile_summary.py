@@ -37,18 +37,26 @@ def test_summary_of_two_executions(tmp_path):
     covered = np.zeros(300_000, bool)  # 1 ns grid
     for _, start, length in kernels:
         covered[int(round(start * 1e3)):int(round((start + length) * 1e3))] = True
-    assert s["executions"] == 2 and s["kernels_per_execution"] == 20
-    assert s["span_ms_per_execution"] == pytest.approx(0.1, abs=1e-6)
-    assert s["kernel_ms_per_execution"] == pytest.approx(sum(k[2] for k in kernels) / 2e3, abs=1e-3)
-    assert s["busy_ms_per_execution"] == pytest.approx(covered.sum() / 2e6, abs=2e-3)
-    assert s["busy_ms_per_execution"] < s["kernel_ms_per_execution"]  # the streams overlap
+    assert s["calls"] == 2 and s["kernels_per_call"] == 20  # calls from the 'XLA Modules' line
+    assert s["kernel_ms_per_call"] == pytest.approx(sum(k[2] for k in kernels) / 2e3, abs=1e-3)
+    assert s["busy_ms_per_call"] == pytest.approx(covered.sum() / 2e6, abs=2e-3)
+    assert s["busy_ms_per_call"] < s["kernel_ms_per_call"]  # the streams overlap
     assert set(s["by_kind"]) == {"gemm", "fusion/other", "attention"}
-    assert sum(k["calls_per_execution"] for k in s["top_kernels"]) == 20
+    assert sum(k["calls_per_call"] for k in s["top_kernels"]) == 20
+    assert s["kernels_outside_cuda_graphs_per_call"] == 20  # no cuda_graph_id stats in this trace
+    # segments: idle gaps over gap_us split the stream; their kernels add up to all kernels
+    starts = np.array(sorted(k[1] for k in kernels))
+    ends = np.array([k[1] + k[2] for k in sorted(kernels, key=lambda k: k[1])])
+    expected = 1 + int(np.sum(starts[1:] - np.maximum.accumulate(ends)[:-1] > 5.0))
+    [t] = summarise(str(tmp_path), gap_us=5.0)
+    assert len(t["segments"]) == expected and sum(seg["kernels"] for seg in t["segments"]) == 40
+    assert summarise(str(tmp_path), calls=4)[0]["kernels_per_call"] == 10
 
 
 def test_kinds():
     assert kind_of("sm90_xmma_gemm_bf16bf16_bf16f32") == "gemm"
     assert kind_of("cutlass_80_tensorop_s16816gemm") == "gemm"
+    assert kind_of("nvjet_sm90_tss_256x64_64x5_1x2_h_bz_NNT") == "gemm"  # cuBLASLt on Hopper
     assert kind_of("loop_multiply_fusion_3") == "fusion/other"
     assert kind_of("cudnn_generated_fort_native_sdpa") == "attention"
 

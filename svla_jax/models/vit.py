@@ -237,8 +237,27 @@ class VisionTower(nn.Module):
         return tokens
 
 
+class _PatchProjection(nn.Module):
+    """The parameters of timm's `patch_embed.proj` (a strided conv): kernel [p, p, 3, D], bias [D]."""
+
+    patch_size: int
+    width: int
+    channels: int = 3
+
+    @nn.compact
+    def __call__(self):
+        kernel = self.param("kernel", nn.initializers.lecun_normal(),
+                            (self.patch_size, self.patch_size, self.channels, self.width))
+        return kernel, self.param("bias", nn.initializers.zeros, (self.width,))
+
+
 class PatchEmbed(nn.Module):
-    """Non-overlapping patches -> linear embedding (timm `patch_embed.proj`, a strided conv)."""
+    """Non-overlapping patches -> linear embedding (timm `patch_embed.proj`, a strided conv).
+
+    Computed as patch extraction (a reshape) and one GEMM rather than as a convolution: the same
+    function and parameters (`proj/kernel` [p, p, 3, D] as nn.Conv lays them out), but XLA keeps a GEMM
+    inside its CUDA graphs, while the cuDNN convolutions ran outside them in the H200 batch-1 profile
+    (docs/BENCHMARKS.md, "Inference latency")."""
 
     patch_size: int
     width: int
@@ -246,7 +265,12 @@ class PatchEmbed(nn.Module):
 
     @nn.compact
     def __call__(self, pixels: jax.Array) -> jax.Array:
-        """pixels float [B, H, W, 3] -> [B, (H/p)*(W/p), D], row-major patch order."""
-        out = nn.Conv(self.width, (self.patch_size, self.patch_size), strides=self.patch_size, padding="VALID",
-                      dtype=self.dtype, name="proj")(pixels.astype(self.dtype))
-        return out.reshape(out.shape[0], -1, self.width)
+        """pixels float [B, H, W, C] -> [B, (H/p)*(W/p), D], row-major patch order."""
+        batch, height, width, channels = pixels.shape
+        p = self.patch_size
+        if height % p or width % p:
+            raise ValueError(f"image {height}x{width} is not a multiple of patch_size {p}")
+        kernel, bias = _PatchProjection(p, self.width, channels, name="proj")()
+        patches = pixels.astype(self.dtype).reshape(batch, height // p, p, width // p, p, channels)
+        out = jnp.einsum("bhpwqc,pqcd->bhwd", patches, kernel.astype(self.dtype)) + bias.astype(self.dtype)
+        return out.reshape(batch, -1, self.width)
