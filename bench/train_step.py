@@ -157,7 +157,8 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
     # as custom calls, so it undercounts on GPU (by ~20x for this step).
     model_flops = _flops(lowered.cost_analysis())
     if flops_only:
-        return dict(which=which, batch=batch_size, llm_seq_len=seq_len, model_tflops_per_step=round(model_flops / 1e12, 3))
+        return dict(which=which, batch=batch_size, llm_seq_len=seq_len, model_flops_per_step=model_flops,
+                    model_tflops_per_step=round(model_flops / 1e12, 3))
     t0 = time.perf_counter()
     # random weights without compiling the model's initialiser (minutes at full size: bench/random_weights.py);
     # frozen leaves drawn directly in their bf16 storage dtype, trainable ones as fp32 masters
@@ -193,7 +194,8 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
         remat=remat, params_total=int(n_total), params_trainable=int(n_trainable),
         step_ms=round(1e3 * step_s, 2), step_ms_all=[round(1e3 * t, 2) for t in times],
         samples_per_s=round(batch_size / step_s, 2), compile_s=round(compile_s, 1), init_s=round(init_s, 1),
-        model_tflops_per_step=round(model_flops / 1e12, 3), compiled_xla_tflops_per_step=round(compiled_flops / 1e12, 3),
+        model_tflops_per_step=round(model_flops / 1e12, 3),
+        compiled_xla_tflops_per_step=round(compiled_flops / 1e12, 3),
         model_tflops_per_s=round(model_flops / step_s / 1e12, 1),
         mfu=round(model_flops / step_s / peak, 4) if peak and model_flops else None,
         peak_memory_gib=round(max(peaks) / 2**30, 2), peak_memory_gib_per_device=[round(b / 2**30, 2) for b in peaks],
@@ -315,7 +317,8 @@ def main(argv=None) -> int:
     for which in args.which.split(","):
         command = [sys.executable, "-m", "bench.train_step", "--one", which, "--out", str(out), "--batch",
                    str(args.batch), "--steps", str(args.steps)] + (["--tiny"] if args.tiny else []) \
-            + (["--remat"] if args.remat else []) + (["--flops-only"] if args.flops_only else []) + ["--devices", str(args.devices), "--fsdp", str(args.fsdp)]
+            + (["--remat"] if args.remat else []) + (["--flops-only"] if args.flops_only else []) \
+            + ["--devices", str(args.devices), "--fsdp", str(args.fsdp)]
         started = time.time()
         try:
             proc = subprocess.run(command, capture_output=True, text=True, timeout=args.timeout, env=dict(os.environ))

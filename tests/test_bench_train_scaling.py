@@ -24,3 +24,20 @@ def test_scaling_efficiency_is_against_one_device_with_a_data_mesh():
     assert "scaling_efficiency" not in rows[2]
     table = train_scaling.markdown(rows)
     assert "| 2 | 2 x 1 | 32 | 180.0 |" in table and "90.0%" in table and "failed: timed out" in table
+
+
+def test_flops_only_counts_the_whole_lora_step():
+    """--flops-only (the lowered step's cost analysis, which the MFU figure divides by) against a hand count
+    for the tiny LLM-alone step: forward and input-gradient GEMMs of every frozen linear (2 x 2 x T x P
+    per sample), attention scores and values (4 T^2 x width forward, twice that backward, per layer).
+    LoRA adapters, norms and elementwise ops add the rest; no weight gradient of the frozen base may be
+    counted (that alone would add 50%)."""
+    flops = {}
+    for batch in (2, 4):
+        result = train_step.bench_jax("jax_llm", batch_size=batch, steps=1, tiny=True, remat=False, flops_only=True)
+        seq, width, mlp, kv_width, layers = result["llm_seq_len"], 64, 128, 32, 2  # bench tiny(): 4 heads, 2 kv
+        linear_params = layers * (2 * width * width + 2 * width * kv_width + 3 * width * mlp)
+        hand = batch * (4 * seq * linear_params + 12 * seq * seq * width * layers)
+        flops[batch] = result["model_flops_per_step"]
+        assert 1.0 < flops[batch] / hand < 1.3, (flops[batch], hand)
+    assert abs(flops[4] / flops[2] - 2.0) < 0.01
