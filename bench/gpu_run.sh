@@ -56,9 +56,13 @@ case "$part" in
     ;;
   train)  # 0.8: leaves room for a sim-warm process started beside it
     export XLA_PYTHON_CLIENT_MEM_FRACTION=0.8
-    timeout 530 python -m bench.train_step --which jax,torch_full,jax_llm,torch --batch 16 --steps 10 \
-      --timeout 240 --out "$OUT" > "$OUT/train_step.log" 2>&1
+    # measured 2026-12-15 on an H200: 306 s in all (jax 206 s of it, compile 164 s), before the profile was added
+    timeout 560 python -m bench.train_step --which jax,torch_full,jax_llm,torch --batch 16 --steps 10 \
+      --timeout 300 --profile /root/prof_train --out "$OUT" > "$OUT/train_step.log" 2>&1
     echo "train_step exit $?" >> "$OUT/status.txt"
+    for which in jax jax_llm; do  # flat copies (the trace's folders nest too deep to come back)
+      find "/root/prof_train/$which" -name '*.xplane.pb' -exec cp {} "$OUT/train_$which.xplane.pb" \; 2>/dev/null
+    done
     ;;
   sim-warm)  # compile MJX-warp's kernels (~250 s on a fresh machine, CPU-bound) into ~/.cache/warp in the
     # background (a new process session outlives the call), while another part measures; no GPU preallocation

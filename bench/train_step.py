@@ -91,7 +91,7 @@ def _flops(cost) -> float:
 
 
 def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, devices: int = 1,
-              fsdp: int = 1, flops_only: bool = False) -> dict:
+              fsdp: int = 1, flops_only: bool = False, profile: str | None = None) -> dict:
     """batch_size is per device: the global batch is batch_size * devices, over a (devices / fsdp, fsdp)
     ('data', 'fsdp') mesh of the first `devices` devices."""
     import jax
@@ -181,6 +181,11 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
     jax.block_until_ready(holder["metrics"])
     times = _time_steps(run, steps, lambda: jax.block_until_ready(holder["metrics"]))
     step_s = statistics.median(times)
+    if profile:  # 3 more steps under the profiler: python -m bench.profile_summary DIR --calls 3
+        with jax.profiler.trace(profile):
+            for _ in range(3):
+                run()
+            jax.block_until_ready(holder["metrics"])
     device = jax.devices()[0]
     peaks = [(d.memory_stats() or {}).get("peak_bytes_in_use", 0) for d in mesh.devices.flat]
     peak = peak_flops(device.device_kind)
@@ -297,6 +302,7 @@ def main(argv=None) -> int:
     parser.add_argument("--devices", type=int, default=1, help="JAX: devices in the mesh (--batch is per device)")
     parser.add_argument("--fsdp", type=int, default=1, help="JAX: size of the mesh's fsdp axis")
     parser.add_argument("--flops-only", action="store_true", help="JAX: only the step's FLOPs (lowered, no weights)")
+    parser.add_argument("--profile", help="JAX: a jax.profiler trace of 3 steps per measurement under DIR/<which>")
     parser.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one measurement in this process
     parser.add_argument("--timeout", type=int, default=400, help="seconds per measurement")
     args = parser.parse_args(argv)
@@ -309,7 +315,7 @@ def main(argv=None) -> int:
             result = bench_torch_full(args.batch, args.steps, args.tiny)
         else:
             result = bench_jax(args.one, args.batch, args.steps, args.tiny, args.remat, args.devices, args.fsdp,
-                               args.flops_only)
+                               args.flops_only, os.path.join(args.profile, args.one) if args.profile else None)
         (out / f"{args.one}.json").write_text(json.dumps(result, indent=1))
         print(json.dumps(result), flush=True)
         return 0
@@ -318,7 +324,8 @@ def main(argv=None) -> int:
         command = [sys.executable, "-m", "bench.train_step", "--one", which, "--out", str(out), "--batch",
                    str(args.batch), "--steps", str(args.steps)] + (["--tiny"] if args.tiny else []) \
             + (["--remat"] if args.remat else []) + (["--flops-only"] if args.flops_only else []) \
-            + ["--devices", str(args.devices), "--fsdp", str(args.fsdp)]
+            + ["--devices", str(args.devices), "--fsdp", str(args.fsdp)] \
+            + (["--profile", args.profile] if args.profile else [])
         started = time.time()
         try:
             proc = subprocess.run(command, capture_output=True, text=True, timeout=args.timeout, env=dict(os.environ))
