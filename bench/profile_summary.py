@@ -107,15 +107,34 @@ def summarise_plane(plane, calls: int | None = None, gap_us: float = 200.0) -> d
     )
 
 
-def host_execute_ms(space, calls: int) -> float | None:
-    """Host time per call inside PjRt's Execute (launching the program: kernels, CUDA-graph updates)."""
-    total = 0
+HOST_SPANS = (  # host spans per call, each the outermost event of its kind (names as jax 0.10/0.11 emit them)
+    ("host_jit_call_ms_per_call", re.compile(r"^PjitFunction\(")),
+    ("host_execute_ms_per_call", re.compile(r"^(PjRtCApiLoadedExecutable::Execute|CommonPjRtLoadedExecutable::Execute)")),
+    ("host_launch_thunks_ms_per_call", re.compile(r"GpuExecutable::ExecuteThunks$")),
+)
+
+
+def host_spans_ms(space, calls: int) -> dict:
+    """Host time per call in the jitted function's call (argument flattening and checks, then Execute),
+    inside PjRt's Execute (argument checks, launching kernels and CUDA graphs,
+    updating graphs whose buffers moved) and inside the thunk launches alone. Where both the C-API
+    wrapper and the inner executable report Execute, only the outer one counts."""
+    totals = {}
     for plane in space.planes:
-        if plane.name.startswith("/host:"):
-            names = {key: meta.name for key, meta in plane.event_metadata.items()}
-            total += sum(e.duration_ps for line in plane.lines for e in line.events
-                         if names.get(e.metadata_id, "").endswith("LoadedExecutable::Execute"))
-    return round(total / calls / 1e9, 3) if total else None
+        if not plane.name.startswith("/host:"):
+            continue
+        names = {key: meta.name for key, meta in plane.event_metadata.items()}
+        for line in plane.lines:
+            for key, pattern in HOST_SPANS:
+                events = [(e.offset_ps, e.offset_ps + e.duration_ps) for e in line.events
+                          if pattern.search(names.get(e.metadata_id, ""))]
+                outer, end = [], -1
+                for start, stop in sorted(events):
+                    if start >= end:  # not nested in the previous one
+                        outer.append(stop - start)
+                        end = stop
+                totals[key] = totals.get(key, 0) + sum(outer)
+    return {key: round(totals[key] / calls / 1e9, 3) if totals.get(key) else None for key, _ in HOST_SPANS}
 
 
 def summarise(trace_dir: str, plane_prefix: str = "/device:GPU", calls: int | None = None,
@@ -132,7 +151,7 @@ def summarise(trace_dir: str, plane_prefix: str = "/device:GPU", calls: int | No
             if plane.name.startswith(plane_prefix):
                 summary = summarise_plane(plane, calls, gap_us)
                 if summary:
-                    summary["host_execute_ms_per_call"] = host_execute_ms(space, summary["calls"])
+                    summary.update(host_spans_ms(space, summary["calls"]))
                     summaries.append(dict(file=str(file), **summary))
     return summaries
 
@@ -155,8 +174,9 @@ def main(argv=None) -> int:
         print(f"{s['plane']} ({s['file']}): {s['calls']} calls {s['module_names']}")
         print(f"  per call: {s['kernels_per_call']} kernels, kernel time {s['kernel_ms_per_call']} ms, GPU busy "
               f"{s['busy_ms_per_call']} ms, {s['cuda_graphs_per_call']} CUDA graphs, "
-              f"{s['kernels_outside_cuda_graphs_per_call']} kernels outside them; host Execute "
-              f"{s['host_execute_ms_per_call']} ms")
+              f"{s['kernels_outside_cuda_graphs_per_call']} kernels outside them; host: jit call "
+              f"{s['host_jit_call_ms_per_call']} ms, Execute "
+              f"{s['host_execute_ms_per_call']} ms, of which launching thunks {s['host_launch_thunks_ms_per_call']} ms")
         print("  segments (kernels / span ms / idle before ms / first kernel):")
         for seg in s["segments"][:12]:
             print(f"    {seg['kernels']:6d} {seg['span_ms']:8.3f} {seg['idle_before_ms']}  {seg['first_kernel']}")

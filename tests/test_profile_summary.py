@@ -64,3 +64,22 @@ def test_kinds():
 def test_no_trace_is_a_clear_error(tmp_path):
     with pytest.raises(FileNotFoundError, match="no \\*.xplane.pb"):
         summarise(str(tmp_path))
+
+
+def test_host_spans_count_outermost_events_once(tmp_path):
+    space = xplane_pb2.XSpace()
+    gpu = space.planes.add(name="/device:GPU:0")
+    _line(gpu, "Stream #1", [("loop_add_fusion", 0, 10), ("loop_add_fusion", 500, 10)], {})
+    host = space.planes.add(name="/host:CPU")
+    metadata = {}
+    # two calls; in each, the C-API Execute wraps the inner executable's Execute (nested, counted once)
+    _line(host, "python", [("PjitFunction(jit(f))", 0, 300), ("PjRtCApiLoadedExecutable::Execute", 50, 200),
+                           ("CommonPjRtLoadedExecutable::Execute (jit_f)", 60, 180),
+                           ("[0] GpuExecutable::ExecuteThunks", 70, 100),
+                           ("PjitFunction(jit(f))", 400, 100), ("PjRtCApiLoadedExecutable::Execute", 420, 60),
+                           ("[0] GpuExecutable::ExecuteThunks", 430, 20)], metadata)
+    (tmp_path / "h.xplane.pb").write_bytes(space.SerializeToString())
+    [s] = summarise(str(tmp_path), calls=2)
+    assert s["host_jit_call_ms_per_call"] == pytest.approx(0.2)
+    assert s["host_execute_ms_per_call"] == pytest.approx(0.13)
+    assert s["host_launch_thunks_ms_per_call"] == pytest.approx(0.06)
