@@ -269,7 +269,8 @@ class PatchEmbed(nn.Module):
         batch, height, width, channels = pixels.shape
         p = self.patch_size
         if height % p or width % p:
-            raise ValueError(f"image {height}x{width} is not a multiple of patch_size {p}")
+            raise ValueError(f"image {height}x{width} is not a multiple of patch_size {p}: resize it to the "
+                             f"tower's image_size (a multiple of {p})")
         kernel, bias = _PatchProjection(p, self.width, channels, name="proj")()
         patches = pixels.astype(self.dtype).reshape(batch, height // p, p, width // p, p, channels)
         out = jnp.einsum("bhpwqc,pqcd->bhwd", patches, kernel.astype(self.dtype)) + bias.astype(self.dtype)
