@@ -30,6 +30,8 @@ export PYTHONPATH="$PWD:$PWD/.gpu_site:/tmp/site:${PYTHONPATH:-}"
 export HF_HUB_OFFLINE=1 TF_CPP_MIN_LOG_LEVEL=2 XLA_PYTHON_CLIENT_MEM_FRACTION=0.9
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.csv" 2>&1
 part=${1:-latency}
+# a profiler trace's own folders nest too deep to come back from the machine: one flat copy of its XPlane
+flat_trace() { find "$1" -name '*.xplane.pb' -exec cp {} "$2" \; 2>/dev/null; }
 # the scene travels once (its own call) and is kept outside the checkout, which each call replaces
 SCENE=${SCENE:-/root/scene/00}
 if [ -d .gpu_scene/00 ] && [ ! -d "$SCENE" ]; then mkdir -p "$(dirname "$SCENE")" && cp -r .gpu_scene/00 "$SCENE"; fi
@@ -50,8 +52,7 @@ case "$part" in
       XLA_FLAGS="$flags" timeout 120 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn \
         --batches 1 --runs 50 --profile "/root/prof_$mode" --out "$OUT/latency_probe.jsonl" > "$OUT/latency_$mode.log" 2>&1
       echo "latency-probe $mode exit $?" >> "$OUT/status.txt"
-      # the trace's own folders nest too deep to come back: one flat copy
-      find "/root/prof_$mode" -name '*.xplane.pb' -exec cp {} "$OUT/semanticvla_b1_cmdbuf_$mode.xplane.pb" \;
+      flat_trace "/root/prof_$mode" "$OUT/semanticvla_b1_cmdbuf_$mode.xplane.pb"
     done
     ;;
   train)  # 0.8: leaves room for a sim-warm process started beside it
@@ -60,9 +61,7 @@ case "$part" in
     timeout 560 python -m bench.train_step --which jax,torch_full,jax_llm,torch --batch 16 --steps 10 \
       --timeout 300 --profile /root/prof_train --out "$OUT" > "$OUT/train_step.log" 2>&1
     echo "train_step exit $?" >> "$OUT/status.txt"
-    for which in jax jax_llm; do  # flat copies (the trace's folders nest too deep to come back)
-      find "/root/prof_train/$which" -name '*.xplane.pb' -exec cp {} "$OUT/train_$which.xplane.pb" \; 2>/dev/null
-    done
+    for which in jax jax_llm; do flat_trace "/root/prof_train/$which" "$OUT/train_$which.xplane.pb"; done
     ;;
   sim-warm)  # compile MJX-warp's kernels (~250 s on a fresh machine, CPU-bound) into ~/.cache/warp in the
     # background (a new process session outlives the call), while another part measures; no GPU preallocation

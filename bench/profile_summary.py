@@ -45,22 +45,26 @@ def _busy_ps(intervals: list[tuple[int, int]]) -> int:
     return busy
 
 
-def _stats(plane, event) -> dict:
-    names = {key: meta.name for key, meta in plane.stat_metadata.items()}
-    value = lambda st: (plane.stat_metadata[st.ref_value].name if st.ref_value else
-                        st.str_value or st.int64_value or st.uint64_value or st.double_value)
-    return {names.get(st.metadata_id, "?"): value(st) for st in event.stats}
+def _graph_id_reader(plane):
+    """event -> its 'cuda_graph_id' stat (None outside CUDA graphs); the stat's id is looked up once."""
+    ids = [key for key, meta in plane.stat_metadata.items() if meta.name == "cuda_graph_id"]
+    if not ids:
+        return lambda event: None
+    graph_stat = ids[0]
+    return lambda event: next((st.int64_value or st.uint64_value for st in event.stats
+                               if st.metadata_id == graph_stat), None)
 
 
 def summarise_plane(plane, calls: int | None = None, gap_us: float = 200.0) -> dict | None:
     """calls: how many program executions the trace holds (default: the 'XLA Modules' line's count,
     else the number of idle-separated segments). Segments: runs of kernels with no idle gap over gap_us."""
     names = {key: meta.name for key, meta in plane.event_metadata.items()}
+    graph_id = _graph_id_reader(plane)
     kernels, modules = [], []
     for line in plane.lines:
         base = line.timestamp_ns * 1000
         events = [(base + e.offset_ps, base + e.offset_ps + e.duration_ps, names.get(e.metadata_id, "?"),
-                   _stats(plane, e).get("cuda_graph_id")) for e in line.events]
+                   graph_id(e)) for e in line.events]
         if line.name == "XLA Modules":
             modules += events
         elif line.name.startswith("Stream"):
@@ -72,9 +76,9 @@ def summarise_plane(plane, calls: int | None = None, gap_us: float = 200.0) -> d
     for kernel in kernels[1:]:
         if kernel[0] - current_end > gap_us * 1e6:  # idle since every kernel so far ended
             segments.append(current)
-            current = []
+            current, current_end = [], kernel[1]
         current.append(kernel)
-        current_end = max(current_end, kernel[1]) if len(current) > 1 else kernel[1]
+        current_end = max(current_end, kernel[1])
     segments.append(current)
     seg_end = lambda seg: max(k[1] for k in seg)
     calls = calls or len(modules) or len(segments)
@@ -114,27 +118,21 @@ HOST_SPANS = (  # host spans per call, each the outermost event of its kind (nam
 )
 
 
-def host_spans_ms(space, calls: int) -> dict:
-    """Host time per call in the jitted function's call (argument flattening and checks, then Execute),
-    inside PjRt's Execute (argument checks, launching kernels and CUDA graphs,
-    updating graphs whose buffers moved) and inside the thunk launches alone. Where both the C-API
-    wrapper and the inner executable report Execute, only the outer one counts."""
-    totals = {}
+def host_span_totals_ps(space) -> dict:
+    """Host time, summed over the trace, in the jitted function's call (argument flattening and checks,
+    then Execute), in PjRt's Execute (launching kernels and CUDA graphs, updating graphs whose buffers
+    moved) and in the thunk launches alone. A thread's events nest (the C-API wrapper's Execute holds
+    the inner executable's), so the union of a kind's intervals counts each span once."""
+    totals = dict.fromkeys((key for key, _ in HOST_SPANS), 0)
     for plane in space.planes:
         if not plane.name.startswith("/host:"):
             continue
         names = {key: meta.name for key, meta in plane.event_metadata.items()}
         for line in plane.lines:
             for key, pattern in HOST_SPANS:
-                events = [(e.offset_ps, e.offset_ps + e.duration_ps) for e in line.events
-                          if pattern.search(names.get(e.metadata_id, ""))]
-                outer, end = [], -1
-                for start, stop in sorted(events):
-                    if start >= end:  # not nested in the previous one
-                        outer.append(stop - start)
-                        end = stop
-                totals[key] = totals.get(key, 0) + sum(outer)
-    return {key: round(totals[key] / calls / 1e9, 3) if totals.get(key) else None for key, _ in HOST_SPANS}
+                totals[key] += _busy_ps([(e.offset_ps, e.offset_ps + e.duration_ps) for e in line.events
+                                         if pattern.search(names.get(e.metadata_id, ""))])
+    return totals
 
 
 def summarise(trace_dir: str, plane_prefix: str = "/device:GPU", calls: int | None = None,
@@ -147,11 +145,13 @@ def summarise(trace_dir: str, plane_prefix: str = "/device:GPU", calls: int | No
     summaries = []
     for file in files:
         space = xplane_pb2.XSpace.FromString(file.read_bytes())
+        host_ps = host_span_totals_ps(space)
         for plane in space.planes:
             if plane.name.startswith(plane_prefix):
                 summary = summarise_plane(plane, calls, gap_us)
                 if summary:
-                    summary.update(host_spans_ms(space, summary["calls"]))
+                    summary.update({key: round(ps / summary["calls"] / 1e9, 3) if ps else None
+                                    for key, ps in host_ps.items()})
                     summaries.append(dict(file=str(file), **summary))
     return summaries
 
