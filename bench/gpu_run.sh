@@ -19,9 +19,10 @@
 #   wheel folders (.whl/cN/scene.mjb.xz.part.a[a-d], 10-13 MiB each; meta.json and init_states.npy in
 #   .whl/c4/scene/), 46-59 MiB a call. Send .whl/c1..c3 one call each (`mkdir -p /root/whl && cp -r
 #   .whl/cN/* /root/whl/`), then with carry [.whl/c4, .gpu_site]:
-#   `cp -r .whl/c4/* /root/whl/ && bash bench/gpu_install.sh && bash bench/gpu_run.sh sim-warm && bash bench/gpu_run.sh train`
+#   `cp -r .whl/c4/* /root/whl/ && bash bench/gpu_install.sh && bash bench/gpu_run.sh sim-warm && bash bench/gpu_run.sh latency-probe`
 #   (gpu_install.sh installs into /tmp/site and rebuilds the scene in /root/scene/00; sim-warm compiles
-#   MJX-warp's kernels in the background while `train` measures), then `bash bench/gpu_run.sh sim`.
+#   MJX-warp's kernels in the background while the probe measures), then `bash bench/gpu_run.sh sim`
+#   (it waits for sim-warm), then `train`, which needs no transfers and so survives a lost machine.
 # Every benchmark appends JSON lines as it measures, so a part cut off by its timeout keeps what it had.
 set -uo pipefail
 OUT=${OUT:-/tmp/gpu_out}
@@ -31,7 +32,11 @@ export HF_HUB_OFFLINE=1 TF_CPP_MIN_LOG_LEVEL=2 XLA_PYTHON_CLIENT_MEM_FRACTION=0.
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.csv" 2>&1
 part=${1:-latency}
 # a profiler trace's own folders nest too deep to come back from the machine: one flat copy of its XPlane
-flat_trace() { find "$1" -name '*.xplane.pb' -exec cp {} "$2" \; 2>/dev/null; }
+# (xz-compressed: a file comes back only under 16 MiB; bench.profile_summary reads .xplane.pb.xz)
+flat_trace() {
+  f=$(find "$1" -name '*.xplane.pb' 2>/dev/null | head -n 1)
+  [ -n "$f" ] && python3 -c 'import lzma, sys; open(sys.argv[2], "wb").write(lzma.compress(open(sys.argv[1], "rb").read(), preset=6))' "$f" "$2.xz"
+}
 # the scene travels once (its own call) and is kept outside the checkout, which each call replaces
 SCENE=${SCENE:-/root/scene/00}
 if [ -d .gpu_scene/00 ] && [ ! -d "$SCENE" ]; then mkdir -p "$(dirname "$SCENE")" && cp -r .gpu_scene/00 "$SCENE"; fi
@@ -46,6 +51,7 @@ case "$part" in
     echo "latency cudnn exit $?" >> "$OUT/status.txt"
     ;;
   latency-probe)  # semanticvla batch 1: XLA's command buffers (CUDA graphs) on vs off, each with a profile
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=0.8  # room for a sim-warm beside it
     # (docs/BENCHMARKS.md, "Batch 1 on an H200"); summarise here: python -m bench.profile_summary DIR --calls 5
     for mode in default off; do
       flags=""; [ "$mode" = off ] && flags="--xla_gpu_enable_command_buffer="
@@ -57,11 +63,14 @@ case "$part" in
     ;;
   train)  # 0.8: leaves room for a sim-warm process started beside it
     export XLA_PYTHON_CLIENT_MEM_FRACTION=0.8
-    # measured 2026-12-15 on an H200: 306 s in all (jax 206 s of it, compile 164 s), before the profile was added
-    timeout 560 python -m bench.train_step --which jax,torch_full,jax_llm,torch --batch 16 --steps 10 \
-      --timeout 300 --profile /root/prof_train --out "$OUT" > "$OUT/train_step.log" 2>&1
+    # measured 2026-12-15 on an H200: jax 206 s (compile 164 s), torch_full + jax_llm + torch 100 s.
+    # WHICH=jax,torch_full,jax_llm,torch gives the LLM-alone pair too; the default compares XLA's
+    # attention with cuDNN flash attention on the full pipeline against its PyTorch reference
+    timeout 540 python -m bench.train_step --which "${WHICH:-torch_full,jax,jax_cudnn}" --batch 16 --steps 10 \
+      --timeout 300 --profile /root/prof_train --out /root/train_out > "$OUT/train_step.log" 2>&1
     echo "train_step exit $?" >> "$OUT/status.txt"
-    for which in jax jax_llm; do flat_trace "/root/prof_train/$which" "$OUT/train_$which.xplane.pb"; done
+    cp /root/train_out/summary.json "$OUT/train_summary.json"  # (at most 8 files come back: not each <which>.json)
+    for which in jax jax_cudnn jax_llm; do flat_trace "/root/prof_train/$which" "$OUT/train_$which.xplane.pb"; done
     ;;
   sim-warm)  # compile MJX-warp's kernels (~250 s on a fresh machine, CPU-bound) into ~/.cache/warp in the
     # background (a new process session outlives the call), while another part measures; no GPU preallocation
@@ -71,6 +80,8 @@ case "$part" in
     echo "sim-warm started" >> "$OUT/status.txt"
     ;;
   sim)
+    # a sim-warm still compiling: wait for it (at most 5 minutes) rather than compile the same kernels twice
+    for _ in $(seq 60); do pgrep -f "out /root/sim_warm.json" > /dev/null || break; sleep 5; done
     [ -e /root/sim_warm.log ] && cp /root/sim_warm.log /root/sim_warm.json "$OUT/" 2>/dev/null
     export MUJOCO_GL=egl
     timeout 560 python -m bench.sim_speed --scene-dir "$SCENE" --worlds 2048,512,64 --image-size 128 \

@@ -2,7 +2,8 @@
 
     python -m bench.profile_summary TRACE_DIR [--top 25] [--json out.json]
 
-Reads every `*.xplane.pb` under TRACE_DIR (bench.latency `--profile DIR` writes one) and, for each
+Reads every `*.xplane.pb` (or `.xplane.pb.xz`, as bench/gpu_run.sh sends them back) under TRACE_DIR
+(bench.latency `--profile DIR` writes one) and, for each
 GPU plane, reports per call (program execution; `--calls`, as the trace may not say): kernels, the
 summed kernel time, the busy time (union of kernel intervals), how many CUDA graphs (XLA command
 buffers) ran and how many kernels ran outside them, and the host time inside PjRt's Execute. The
@@ -18,6 +19,7 @@ from __future__ import annotations
 import argparse
 import collections
 import json
+import lzma
 import pathlib
 import re
 import sys
@@ -139,12 +141,14 @@ def summarise(trace_dir: str, plane_prefix: str = "/device:GPU", calls: int | No
               gap_us: float = 200.0) -> list[dict]:
     from tensorflow.tsl.profiler.protobuf import xplane_pb2
 
-    files = sorted(pathlib.Path(trace_dir).rglob("*.xplane.pb"))
+    root = pathlib.Path(trace_dir)
+    files = sorted(list(root.rglob("*.xplane.pb")) + list(root.rglob("*.xplane.pb.xz")))
     if not files:
         raise FileNotFoundError(f"no *.xplane.pb under {trace_dir}: pass the directory given to jax.profiler.trace")
     summaries = []
     for file in files:
-        space = xplane_pb2.XSpace.FromString(file.read_bytes())
+        raw = file.read_bytes()
+        space = xplane_pb2.XSpace.FromString(lzma.decompress(raw) if file.suffix == ".xz" else raw)
         host_ps = host_span_totals_ps(space)
         for plane in space.planes:
             if plane.name.startswith(plane_prefix):

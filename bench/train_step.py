@@ -13,6 +13,8 @@ writes DIR/<which>.json plus DIR/summary.json:
   torch_full  the whole pipeline's shapes in PyTorch (bench/torch_reference.py: timm towers, HF text
            tower and Llama, projector, heads) with PEFT LoRA r=64 on the towers' and the LLM's linears:
            the like-for-like reference of `jax`
+  jax_cudnn, jax_llm_cudnn  the same two steps with cuDNN flash attention (forward and backward) in
+           every transformer instead of XLA's default attention (GPU only)
   torch    HF transformers LlamaModel with Llama-2-7B shapes, PEFT LoRA r=64 alpha=128 'all-linear',
            adapters in fp32 (PEFT's default), bf16 autocast, torch.optim.AdamW; B sequences of the
            policy's LLM length; loss on the action placeholders' hidden states as in the policy
@@ -43,7 +45,7 @@ TINY_PROMPT_LEN, TINY_TEXT_LEN = 40, 24  # = configs/common.py tiny()
 PEAK_BF16_FLOPS = {"H100": 989.4e12, "H200": 989.4e12, "A100": 312e12}  # dense, SXM
 
 
-def model_config(tiny: bool, remat: bool = False):
+def model_config(tiny: bool, remat: bool = False, attention_impl: str | None = None):
     from svla_jax.models.llama import llama2_7b
     from svla_jax.models.lora import LoRAConfig
     from svla_jax.models.policy import SemanticVLAConfig
@@ -63,7 +65,23 @@ def model_config(tiny: bool, remat: bool = False):
         llm = dataclasses.replace(llm, vocab_size=1024, width=64, depth=2, num_heads=4, num_kv_heads=2, mlp_dim=128)
         lora, pairs = LoRAConfig(rank=4, alpha=8.0, targets=LORA_TARGETS), ((0, 0),)
     return SemanticVLAConfig(dino=dino, siglip=siglip, text=text, llm=llm, dense_fuser_pairs=pairs, dtype=dtype,
-                             lora=lora, remat=remat)
+                             lora=lora, remat=remat, attention_impl=attention_impl)
+
+
+JAX_STEPS = ("jax", "jax_llm")
+
+
+def split_which(which: str) -> tuple[str, str | None]:
+    """'jax_llm_cudnn' -> ('jax_llm', 'cudnn'): the JAX step and its attention implementation."""
+    base, _, impl = which.rpartition("_cudnn")
+    if not impl and base in JAX_STEPS:
+        return base, "cudnn"
+    if which in JAX_STEPS:
+        return which, None
+    raise ValueError(f"unknown measurement {which!r}; valid: {', '.join(VALID_WHICH)}")
+
+
+VALID_WHICH = ("jax", "jax_cudnn", "jax_llm", "jax_llm_cudnn", "torch_full", "torch")
 
 
 def train_config():
@@ -106,7 +124,8 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
     from train.state import create_state
     from train.step import jit_train_step, make_train_step
 
-    cfg = model_config(tiny, remat)
+    step_kind, attention_impl = split_which(which)
+    cfg = model_config(tiny, remat, attention_impl)
     opt, schedule = optim.make_optimizer(train_config()), optim.learning_rate_schedule(train_config())
     key = jax.random.PRNGKey(0)
     if devices > len(jax.devices()) or devices % fsdp:
@@ -115,7 +134,7 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
     per_device_batch, batch_size = batch_size, batch_size * devices
     prompt_len, text_len = (TINY_PROMPT_LEN, TINY_TEXT_LEN) if tiny else (PROMPT_LEN, TEXT_LEN)
     seq_len = cfg.seq_len(prompt_len)
-    if which == "jax":
+    if step_kind == "jax":
         model = SemanticVLA(cfg)
         batch = example_batch(cfg, batch_size, prompt_len, text_len, key=jax.random.PRNGKey(1))
         init = lambda k: init_params(model, k)
@@ -181,9 +200,10 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
     jax.block_until_ready(holder["metrics"])
     times = _time_steps(run, steps, lambda: jax.block_until_ready(holder["metrics"]))
     step_s = statistics.median(times)
-    if profile:  # 3 more steps under the profiler: python -m bench.profile_summary DIR --calls 3
+    if profile:  # 2 more steps under the profiler (a trace file stays under 16 MiB compressed):
+        # python -m bench.profile_summary DIR --calls 2
         with jax.profiler.trace(profile):
-            for _ in range(3):
+            for _ in range(2):
                 run()
             jax.block_until_ready(holder["metrics"])
     device = jax.devices()[0]
@@ -193,7 +213,7 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
     n_trainable = sum(x.size for x in jax.tree.leaves(abstract_state.trainable))
     n_total = n_trainable + sum(x.size for x in jax.tree.leaves(abstract_state.frozen))
     return dict(
-        which=which, device=device.device_kind, jax=jax.__version__, batch=batch_size,
+        which=which, attention_impl=attention_impl or "default", device=device.device_kind, jax=jax.__version__, batch=batch_size,
         batch_per_device=per_device_batch, devices=devices, mesh=dict(data=devices // fsdp, fsdp=fsdp),
         llm_seq_len=seq_len,
         remat=remat, params_total=int(n_total), params_trainable=int(n_trainable),
@@ -296,13 +316,13 @@ def main(argv=None) -> int:
     parser.add_argument("--out", required=True, help="directory for the JSON results")
     parser.add_argument("--batch", type=int, default=16)
     parser.add_argument("--steps", type=int, default=10)
-    parser.add_argument("--which", default="jax,torch_full,jax_llm,torch", help="comma-separated: jax, jax_llm, torch_full, torch")
+    parser.add_argument("--which", default="jax,torch_full,jax_llm,torch", help="comma-separated: " + ", ".join(VALID_WHICH))
     parser.add_argument("--tiny", action="store_true", help="tiny shapes (CPU check of the script)")
     parser.add_argument("--remat", action="store_true", help="rematerialise each LLM layer")
     parser.add_argument("--devices", type=int, default=1, help="JAX: devices in the mesh (--batch is per device)")
     parser.add_argument("--fsdp", type=int, default=1, help="JAX: size of the mesh's fsdp axis")
     parser.add_argument("--flops-only", action="store_true", help="JAX: only the step's FLOPs (lowered, no weights)")
-    parser.add_argument("--profile", help="JAX: a jax.profiler trace of 3 steps per measurement under DIR/<which>")
+    parser.add_argument("--profile", help="JAX: a jax.profiler trace of 2 steps per measurement under DIR/<which>")
     parser.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one measurement in this process
     parser.add_argument("--timeout", type=int, default=400, help="seconds per measurement")
     args = parser.parse_args(argv)
@@ -321,6 +341,8 @@ def main(argv=None) -> int:
         return 0
     summary = {}
     for which in args.which.split(","):
+        if which not in VALID_WHICH:
+            parser.error(f"--which {which!r} is not a measurement; valid: {', '.join(VALID_WHICH)}")
         command = [sys.executable, "-m", "bench.train_step", "--one", which, "--out", str(out), "--batch",
                    str(args.batch), "--steps", str(args.steps)] + (["--tiny"] if args.tiny else []) \
             + (["--remat"] if args.remat else []) + (["--flops-only"] if args.flops_only else []) \
@@ -337,7 +359,8 @@ def main(argv=None) -> int:
         summary[which] = json.loads(file.read_text()) if ok and file.exists() else dict(error=tail)
         summary[which]["wall_s"] = round(time.time() - started, 1)
         print(which, json.dumps(summary[which])[:2000], flush=True)
-    for ours, reference in (("jax", "torch"), ("jax", "torch_full"), ("jax_llm", "torch")):
+    for ours, reference in (("jax", "torch_full"), ("jax_cudnn", "torch_full"), ("jax_llm", "torch"),
+                            ("jax_llm_cudnn", "torch")):
         if "samples_per_s" in summary.get(ours, {}) and "samples_per_s" in summary.get(reference, {}):
             summary[f"speedup_{ours}_vs_{reference}"] = round(
                 summary[ours]["samples_per_s"] / summary[reference]["samples_per_s"], 3)

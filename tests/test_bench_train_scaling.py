@@ -1,4 +1,6 @@
 """bench/train_step.py on a multi-device mesh (fake CPU devices) and bench/train_scaling.py's arithmetic."""
+import pytest
+
 from bench import train_scaling, train_step
 
 
@@ -41,3 +43,14 @@ def test_flops_only_counts_the_whole_lora_step():
         flops[batch] = result["model_flops_per_step"]
         assert 1.0 < flops[batch] / hand < 1.3, (flops[batch], hand)
     assert abs(flops[4] / flops[2] - 2.0) < 0.01
+
+
+def test_measurement_names_select_the_step_and_attention_kernel():
+    assert train_step.split_which("jax") == ("jax", None)
+    assert train_step.split_which("jax_cudnn") == ("jax", "cudnn")
+    assert train_step.split_which("jax_llm_cudnn") == ("jax_llm", "cudnn")
+    for bad in ("torch_cudnn", "jax_flash", "cudnn"):
+        with pytest.raises(ValueError, match="valid: jax, jax_cudnn"):
+            train_step.split_which(bad)
+    with pytest.raises(SystemExit):
+        train_step.main(["--out", "/tmp/unused_train_step", "--which", "jax,jax_fast"])

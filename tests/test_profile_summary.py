@@ -1,4 +1,6 @@
 """bench.profile_summary on a hand-built XPlane: counts, kernel time and busy time (interval union)."""
+import lzma
+
 import numpy as np
 import pytest
 
@@ -51,6 +53,12 @@ def test_summary_of_two_executions(tmp_path):
     [t] = summarise(str(tmp_path), gap_us=5.0)
     assert len(t["segments"]) == expected and sum(seg["kernels"] for seg in t["segments"]) == 40
     assert summarise(str(tmp_path), calls=4)[0]["kernels_per_call"] == 10
+    # the xz copy bench/gpu_run.sh sends back reads the same
+    packed = tmp_path / "packed"
+    packed.mkdir()
+    (packed / "host.xplane.pb.xz").write_bytes(lzma.compress(space.SerializeToString()))
+    [u] = summarise(str(packed))
+    assert {k: v for k, v in u.items() if k != "file"} == {k: v for k, v in s.items() if k != "file"}
 
 
 def test_kinds():
