@@ -5,7 +5,8 @@
 #                                 # (CONFIGS=semanticvla,semanticvla_lite by default; each JAX (config, batch)
 #                                 # compiles in 35-50 s on an H100, so a call holds about two configs; then
 #                                 # CONFIGS=openvla_oft in a second call)
-#   bash bench/gpu_run.sh latency-probe  # issue 7 batch 1 with CUDA graphs on / off, profiles (about 2 x 60 s)
+#   bash bench/gpu_run.sh latency-probe  # issue 7 batch 1 with CUDA graphs on / off, profiles (about 2 x 60 s),
+#                                 # then weight-only int8 at batch 1 and 8
 #   bash bench/gpu_run.sh train   # issue 5 train step: JAX full pipeline and LLM alone, each with its PEFT reference
 #   bash bench/gpu_run.sh sim     # issue 6 MJX env-steps/s at 64/512/2048 worlds, default vs fast solver
 #
@@ -60,6 +61,10 @@ case "$part" in
       echo "latency-probe $mode exit $?" >> "$OUT/status.txt"
       flat_trace "/root/prof_$mode" "$OUT/semanticvla_b1_cmdbuf_$mode.xplane.pb"
     done
+    # weight-only int8 (half the weight bytes; its action error against bf16 is in the JSON line)
+    timeout 150 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn --int8 \
+      --batches 1,8 --runs 50 --out "$OUT/latency_probe.jsonl" > "$OUT/latency_int8.log" 2>&1
+    echo "latency-probe int8 exit $?" >> "$OUT/status.txt"
     ;;
   train)  # 0.8: leaves room for a sim-warm process started beside it
     export XLA_PYTHON_CLIENT_MEM_FRACTION=0.8
