@@ -71,7 +71,8 @@ case "$part" in
     # measured 2026-12-15 on an H200: jax 206 s (compile 164 s), torch_full + jax_llm + torch 100 s.
     # WHICH=jax,torch_full,jax_llm,torch gives the LLM-alone pair too; the default compares XLA's
     # attention with cuDNN flash attention on the full pipeline against its PyTorch reference
-    timeout 540 python -m bench.train_step --which "${WHICH:-torch_full,jax,jax_cudnn}" --batch 16 --steps 10 \
+    # TRAIN_TIMEOUT / WHICH shrink the part to what device time is left (about 200 s per JAX measurement)
+    timeout "${TRAIN_TIMEOUT:-540}" python -m bench.train_step --which "${WHICH:-torch_full,jax,jax_cudnn}" --batch 16 --steps 10 \
       --timeout 300 --profile /root/prof_train --out /root/train_out > "$OUT/train_step.log" 2>&1
     echo "train_step exit $?" >> "$OUT/status.txt"
     cp /root/train_out/summary.json "$OUT/train_summary.json"  # (at most 8 files come back: not each <which>.json)

@@ -359,13 +359,20 @@ def main(argv=None) -> int:
         summary[which] = json.loads(file.read_text()) if ok and file.exists() else dict(error=tail)
         summary[which]["wall_s"] = round(time.time() - started, 1)
         print(which, json.dumps(summary[which])[:2000], flush=True)
+        # rewritten after each measurement: a run cut off by an outer timeout keeps what it measured
+        (out / "summary.json").write_text(json.dumps(with_speedups(summary), indent=1))
+    return 0
+
+
+def with_speedups(summary: dict) -> dict:
+    """summary plus speedup_<ours>_vs_<reference> (samples/s ratio) for each pair measured in it."""
+    summary = {k: v for k, v in summary.items() if not k.startswith("speedup_")}
     for ours, reference in (("jax", "torch_full"), ("jax_cudnn", "torch_full"), ("jax_llm", "torch"),
                             ("jax_llm_cudnn", "torch")):
         if "samples_per_s" in summary.get(ours, {}) and "samples_per_s" in summary.get(reference, {}):
             summary[f"speedup_{ours}_vs_{reference}"] = round(
                 summary[ours]["samples_per_s"] / summary[reference]["samples_per_s"], 3)
-    (out / "summary.json").write_text(json.dumps(summary, indent=1))
-    return 0
+    return summary
 
 
 if __name__ == "__main__":

@@ -54,3 +54,11 @@ def test_measurement_names_select_the_step_and_attention_kernel():
             train_step.split_which(bad)
     with pytest.raises(SystemExit):
         train_step.main(["--out", "/tmp/unused_train_step", "--which", "jax,jax_fast"])
+
+
+def test_speedups_are_the_samples_per_second_ratio_of_measured_pairs_only():
+    summary = {"torch_full": {"samples_per_s": 40.0}, "jax": {"samples_per_s": 50.0},
+               "jax_cudnn": {"error": "timed out"}, "speedup_jax_vs_torch_full": 9.9}
+    out = train_step.with_speedups(summary)
+    assert out["speedup_jax_vs_torch_full"] == 1.25  # recomputed, not the stale value
+    assert "speedup_jax_cudnn_vs_torch_full" not in out and "speedup_jax_llm_vs_torch" not in out
