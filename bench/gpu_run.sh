@@ -66,8 +66,8 @@ case "$part" in
       --batches 1,8 --runs 50 --out "$OUT/latency_probe.jsonl" > "$OUT/latency_int8.log" 2>&1
     echo "latency-probe int8 exit $?" >> "$OUT/status.txt"
     ;;
-  train)  # 0.8: leaves room for a sim-warm process started beside it
-    export XLA_PYTHON_CLIENT_MEM_FRACTION=0.8
+  train)  # 0.8: leaves room for a sim-warm process started beside it (on an 80 GB H100 alone: TRAIN_MEM_FRACTION=0.95)
+    export XLA_PYTHON_CLIENT_MEM_FRACTION=${TRAIN_MEM_FRACTION:-0.8}
     # measured 2026-12-15 on an H200: jax 206 s (compile 164 s), torch_full + jax_llm + torch 100 s.
     # WHICH=jax,torch_full,jax_llm,torch gives the LLM-alone pair too; the default compares XLA's
     # attention with cuDNN flash attention on the full pipeline against its PyTorch reference
