@@ -54,7 +54,8 @@ case "$part" in
   latency-probe)  # semanticvla batch 1: XLA's command buffers (CUDA graphs) on vs off, each with a profile
     export XLA_PYTHON_CLIENT_MEM_FRACTION=0.8  # room for a sim-warm beside it
     # (docs/BENCHMARKS.md, "Batch 1 on an H200"); summarise here: python -m bench.profile_summary DIR --calls 5
-    for mode in default off; do
+    # PROBE_MODES / PROBE_INT8=0 shrink it to what device time is left (each mode: about 60-80 s)
+    for mode in ${PROBE_MODES:-default off}; do
       flags=""; [ "$mode" = off ] && flags="--xla_gpu_enable_command_buffer="
       XLA_FLAGS="$flags" timeout 120 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn \
         --batches 1 --runs 50 --profile "/root/prof_$mode" --out "$OUT/latency_probe.jsonl" > "$OUT/latency_$mode.log" 2>&1
@@ -62,9 +63,11 @@ case "$part" in
       flat_trace "/root/prof_$mode" "$OUT/semanticvla_b1_cmdbuf_$mode.xplane.pb"
     done
     # weight-only int8 (half the weight bytes; its action error against bf16 is in the JSON line)
-    timeout 150 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn --int8 \
-      --batches 1,8 --runs 50 --out "$OUT/latency_probe.jsonl" > "$OUT/latency_int8.log" 2>&1
-    echo "latency-probe int8 exit $?" >> "$OUT/status.txt"
+    if [ "${PROBE_INT8:-1}" = 1 ]; then
+      timeout 150 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn --int8 \
+        --batches 1,8 --runs 50 --out "$OUT/latency_probe.jsonl" > "$OUT/latency_int8.log" 2>&1
+      echo "latency-probe int8 exit $?" >> "$OUT/status.txt"
+    fi
     ;;
   train)  # 0.8: leaves room for a sim-warm process started beside it (on an 80 GB H100 alone: TRAIN_MEM_FRACTION=0.95)
     export XLA_PYTHON_CLIENT_MEM_FRACTION=${TRAIN_MEM_FRACTION:-0.8}
