@@ -68,20 +68,17 @@ def model_config(tiny: bool, remat: bool = False, attention_impl: str | None = N
                              lora=lora, remat=remat, attention_impl=attention_impl)
 
 
-JAX_STEPS = ("jax", "jax_llm")
+REFERENCE = {"jax": "torch_full", "jax_llm": "torch"}  # each JAX step -> its like-for-like PyTorch measurement
+JAX_WHICH = tuple(f"{step}{suffix}" for step in REFERENCE for suffix in ("", "_cudnn"))  # XLA's / cuDNN attention
+VALID_WHICH = JAX_WHICH + tuple(REFERENCE.values())
 
 
 def split_which(which: str) -> tuple[str, str | None]:
     """'jax_llm_cudnn' -> ('jax_llm', 'cudnn'): the JAX step and its attention implementation."""
-    base, _, impl = which.rpartition("_cudnn")
-    if not impl and base in JAX_STEPS:
-        return base, "cudnn"
-    if which in JAX_STEPS:
-        return which, None
+    step = which.removesuffix("_cudnn")
+    if step in REFERENCE:
+        return step, ("cudnn" if step != which else None)
     raise ValueError(f"unknown measurement {which!r}; valid: {', '.join(VALID_WHICH)}")
-
-
-VALID_WHICH = ("jax", "jax_cudnn", "jax_llm", "jax_llm_cudnn", "torch_full", "torch")
 
 
 def train_config():
@@ -339,10 +336,12 @@ def main(argv=None) -> int:
         (out / f"{args.one}.json").write_text(json.dumps(result, indent=1))
         print(json.dumps(result), flush=True)
         return 0
+    measurements = args.which.split(",")
+    unknown = [which for which in measurements if which not in VALID_WHICH]
+    if unknown:  # before any measurement runs (each takes minutes)
+        parser.error(f"--which {','.join(unknown)!r} is not a measurement; valid: {', '.join(VALID_WHICH)}")
     summary = {}
-    for which in args.which.split(","):
-        if which not in VALID_WHICH:
-            parser.error(f"--which {which!r} is not a measurement; valid: {', '.join(VALID_WHICH)}")
+    for which in measurements:
         command = [sys.executable, "-m", "bench.train_step", "--one", which, "--out", str(out), "--batch",
                    str(args.batch), "--steps", str(args.steps)] + (["--tiny"] if args.tiny else []) \
             + (["--remat"] if args.remat else []) + (["--flops-only"] if args.flops_only else []) \
@@ -367,8 +366,8 @@ def main(argv=None) -> int:
 def with_speedups(summary: dict) -> dict:
     """summary plus speedup_<ours>_vs_<reference> (samples/s ratio) for each pair measured in it."""
     summary = {k: v for k, v in summary.items() if not k.startswith("speedup_")}
-    for ours, reference in (("jax", "torch_full"), ("jax_cudnn", "torch_full"), ("jax_llm", "torch"),
-                            ("jax_llm_cudnn", "torch")):
+    for ours in JAX_WHICH:
+        reference = REFERENCE[split_which(ours)[0]]
         if "samples_per_s" in summary.get(ours, {}) and "samples_per_s" in summary.get(reference, {}):
             summary[f"speedup_{ours}_vs_{reference}"] = round(
                 summary[ours]["samples_per_s"] / summary[reference]["samples_per_s"], 3)
