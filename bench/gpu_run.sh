@@ -51,20 +51,25 @@ case "$part" in
       --out "$OUT/latency.jsonl" > "$OUT/latency_cudnn.log" 2>&1
     echo "latency cudnn exit $?" >> "$OUT/status.txt"
     ;;
-  latency-probe)  # semanticvla batch 1: XLA's command buffers (CUDA graphs) on vs off, each with a profile
+  latency-probe)  # semanticvla batch 1: XLA's command buffers (CUDA graphs) on vs off, separate vs fused LLM
+    # projections, each with a profile
     export XLA_PYTHON_CLIENT_MEM_FRACTION=0.8  # room for a sim-warm beside it
     # (docs/BENCHMARKS.md, "Batch 1 on an H200"); summarise here: python -m bench.profile_summary DIR --calls 5
-    # PROBE_MODES / PROBE_INT8=0 shrink it to what device time is left (each mode: about 60-80 s)
+    # PROBE_MODES / PROBE_INT8=0 / PROBE_PROJECTIONS=fused shrink it to what device time is left (each
+    # mode: about 60-80 s per layout)
     for mode in ${PROBE_MODES:-default off}; do
       flags=""; [ "$mode" = off ] && flags="--xla_gpu_enable_command_buffer="
-      XLA_FLAGS="$flags" timeout 120 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn \
-        --batches 1 --runs 50 --profile "/root/prof_$mode" --out "$OUT/latency_probe.jsonl" > "$OUT/latency_$mode.log" 2>&1
+      # each mode: the LLM's separate q/k/v, gate/up weights, then the fused layout (llama.fuse_projections)
+      XLA_FLAGS="$flags" timeout 200 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn \
+        --batches 1 --runs 50 --projections "${PROBE_PROJECTIONS:-separate,fused}" --profile "/root/prof_$mode" \
+        --out "$OUT/latency_probe.jsonl" > "$OUT/latency_$mode.log" 2>&1
       echo "latency-probe $mode exit $?" >> "$OUT/status.txt"
-      flat_trace "/root/prof_$mode" "$OUT/semanticvla_b1_cmdbuf_$mode.xplane.pb"
+      flat_trace "/root/prof_$mode/semanticvla_b1" "$OUT/semanticvla_b1_cmdbuf_$mode.xplane.pb"
+      flat_trace "/root/prof_$mode/semanticvla_b1_fused" "$OUT/semanticvla_b1_fused_cmdbuf_$mode.xplane.pb"
     done
     # weight-only int8 (half the weight bytes; its action error against bf16 is in the JSON line)
     if [ "${PROBE_INT8:-1}" = 1 ]; then
-      timeout 150 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn --int8 \
+      timeout 150 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn --int8 --projections fused \
         --batches 1,8 --runs 50 --out "$OUT/latency_probe.jsonl" > "$OUT/latency_int8.log" 2>&1
       echo "latency-probe int8 exit $?" >> "$OUT/status.txt"
     fi

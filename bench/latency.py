@@ -2,6 +2,7 @@
 
     python -m bench.latency [--configs semanticvla,semanticvla_lite,openvla_oft] [--batches 1,8,64]
                             [--runs 50] [--prompt-len 24] [--attention-impl cudnn] [--int8] [--torch]
+                            [--projections separate,fused]
                             [--profile TRACE_DIR]
                             [--out results.json]
 
@@ -20,6 +21,7 @@ import statistics
 import subprocess
 import sys
 import time
+import warnings
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -63,13 +65,17 @@ def random_bf16_params(model, model_config, prompt_len: int, text_len: int):
 
 
 def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attention_impl: str | None, out,
-              int8: bool = False, profile: str | None = None):
+              int8: bool = False, profile: str | None = None, layouts: tuple[str, ...] = ("separate",)):
+    """layouts: "separate" (q/k/v, gate/up as in the checkpoint) and/or "fused" (llama.fuse_projections),
+    measured back to back on the same weights."""
     import jax
     import jax.numpy as jnp
 
     sys.path.insert(0, ROOT)
     from svla_jax.config_loader import load_config
     from svla_jax.models import SemanticVLA, SemanticVLAConfig, example_batch
+    from svla_jax.models.llama import fuse_projections
+    from svla_jax.models.lora import merge_lora
 
     overrides = ["model.dtype=bfloat16", f"prompt_len={prompt_len}"]
     if attention_impl:
@@ -81,41 +87,50 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
     params = random_bf16_params(model, model_config, prompt_len, config.text_len)
     init_seconds = time.time() - start
     print(f"[{name}] random bf16 weights in {init_seconds:.1f} s", file=sys.stderr, flush=True)
-    action_error = None
     # Inference runs with the LoRA adapters merged into the base weights (as OFT deploys): one matmul per
     # linear layer instead of three, and the PyTorch reference has no adapters either.
-    from svla_jax.models.lora import merge_lora
+    lora, model_config = model_config.lora, model_config.without_lora()
+    if lora.enabled:
+        params = jax.jit(lambda p: merge_lora(p, lora))(params)
+    for layout in layouts:
+        if layout == "fused":  # the separate weights are not needed after this: donated, so freed
+            with warnings.catch_warnings():  # (their shapes differ from the fused ones': none is reused)
+                warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
+                params = jax.jit(lambda p: {**p, "llm": fuse_projections(p["llm"])}, donate_argnums=0)(params)
+            model_config = model_config.with_fused_projections()
+        model = SemanticVLA(model_config)
+        run_params, action_error = params, None
+        if int8:  # weight-only int8, with its action error against the bf16 weights it came from
+            from svla_jax.models.quantize import quantize_int8
 
-    if model_config.lora.enabled:
-        model = SemanticVLA(model_config.without_lora())
-        params = jax.jit(lambda p: merge_lora(p, model_config.lora))(params)
-    if int8:  # weight-only int8, with its action error against the bf16 weights it came from
-        from svla_jax.models.quantize import quantize_int8
-
-        quantized = jax.jit(quantize_int8)(params)
-        check = example_batch(model_config, 8, prompt_len, config.text_len, key=jax.random.PRNGKey(2))
-        apply = jax.jit(lambda p, b: model.apply({"params": p}, b))
-        error = jnp.abs(apply(quantized, check) - apply(params, check))
-        action_error = dict(mean=float(error.mean()), max=float(error.max()))
-        params = quantized
-    forward = jax.jit(lambda p, b: model.apply({"params": p}, b))
-    for batch_size in batches:
-        batch = example_batch(model_config, batch_size, prompt_len, config.text_len, key=jax.random.PRNGKey(1))
-        start = time.time()
-        compiled = forward.lower(params, batch).compile()
-        compile_seconds = time.time() - start
-        print(f"[{name}] batch {batch_size} compiled in {compile_seconds:.1f} s", file=sys.stderr, flush=True)
-        seconds = _median_seconds(lambda: jax.block_until_ready(compiled(params, batch)), runs)
-        if profile:  # a few more calls under the profiler: python -m bench.profile_summary reads it
-            with jax.profiler.trace(os.path.join(profile, f"{name.replace(':', '_')}_b{batch_size}")):
-                for _ in range(5):
-                    jax.block_until_ready(compiled(params, batch))
-        _emit(dict(framework="jax", config=name, batch=batch_size, latency_ms=round(seconds * 1e3, 3),
-                   actions_per_s=round(batch_size * model_config.action_chunk / seconds, 1),
-                   llm_seq_len=model_config.seq_len(prompt_len), compile_s=round(compile_seconds, 1),
-                   init_s=round(init_seconds, 1), attention_impl=attention_impl or "default",
-                   weights="int8" if int8 else "bf16", lora="merged", int8_action_error_vs_bf16=action_error,
-                   device=str(jax.devices()[0].device_kind), jax=jax.__version__), out)
+            run_params = jax.jit(quantize_int8)(params)
+            check = example_batch(model_config, 8, prompt_len, config.text_len, key=jax.random.PRNGKey(2))
+            apply = jax.jit(lambda p, b: model.apply({"params": p}, b))
+            error = jnp.abs(apply(run_params, check) - apply(params, check))
+            action_error = dict(mean=float(error.mean()), max=float(error.max()))
+        num_arrays = len(jax.tree.leaves(run_params))
+        forward = jax.jit(lambda p, b: model.apply({"params": p}, b))
+        for batch_size in batches:
+            batch = example_batch(model_config, batch_size, prompt_len, config.text_len, key=jax.random.PRNGKey(1))
+            start = time.time()
+            compiled = forward.lower(run_params, batch).compile()
+            compile_seconds = time.time() - start
+            print(f"[{name}] {layout} batch {batch_size} compiled in {compile_seconds:.1f} s", file=sys.stderr,
+                  flush=True)
+            seconds = _median_seconds(lambda: jax.block_until_ready(compiled(run_params, batch)), runs)
+            if profile:  # a few more calls under the profiler: python -m bench.profile_summary reads it
+                suffix = "" if layout == "separate" else f"_{layout}"
+                with jax.profiler.trace(os.path.join(profile, f"{name.replace(':', '_')}_b{batch_size}{suffix}")):
+                    for _ in range(5):
+                        jax.block_until_ready(compiled(run_params, batch))
+            _emit(dict(framework="jax", config=name, batch=batch_size, latency_ms=round(seconds * 1e3, 3),
+                       actions_per_s=round(batch_size * model_config.action_chunk / seconds, 1),
+                       llm_seq_len=model_config.seq_len(prompt_len), compile_s=round(compile_seconds, 1),
+                       init_s=round(init_seconds, 1), attention_impl=attention_impl or "default",
+                       weights="int8" if int8 else "bf16", lora="merged", projections=layout,
+                       weight_arrays=num_arrays, int8_action_error_vs_bf16=action_error,
+                       device=str(jax.devices()[0].device_kind), jax=jax.__version__), out)
+        del run_params
 
 
 def bench_torch(name: str, batches: list[int], runs: int, prompt_len: int, out, full_size: bool = True):
@@ -160,6 +175,9 @@ def main(argv=None):
     parser.add_argument("--attention-impl", default=None, choices=[None, "xla", "cudnn"])
     parser.add_argument("--torch", action="store_true", help="also measure the PyTorch eager reference")
     parser.add_argument("--int8", action="store_true", help="weight-only int8 (reports its action error vs bf16)")
+    parser.add_argument("--projections", default="separate",
+                        help="LLM weight layout(s), comma list: separate (q/k/v, gate/up) and/or fused "
+                        "(qkv_proj, gate_up_proj: llama.fuse_projections), measured back to back")
     parser.add_argument("--profile", help="JAX: also write a profiler trace per (config, batch) under this "
                         "directory (summarise it with python -m bench.profile_summary)")
     parser.add_argument("--part", choices=["jax", "torch"], default=None, help=argparse.SUPPRESS)
@@ -167,10 +185,14 @@ def main(argv=None):
     args = parser.parse_args(argv)
     batches = [int(b) for b in args.batches.split(",")]
     names = args.configs.split(",")
+    layouts = tuple(args.projections.split(","))
+    if not set(layouts) <= {"separate", "fused"} or len(set(layouts)) != len(layouts) or \
+            (layouts.count("fused") and layouts.index("fused") != len(layouts) - 1):
+        parser.error(f"--projections {args.projections!r}: use separate, fused or separate,fused")
     if args.part == "jax":
         for name in names:
             bench_jax(name, batches, args.runs, args.prompt_len, args.attention_impl, args.out, args.int8,
-                      args.profile)
+                      args.profile, layouts)
         return
     if args.part == "torch":
         for name in names:
@@ -182,6 +204,7 @@ def main(argv=None):
     common += ["--out", args.out] if args.out else []
     jax_args = ["--attention-impl", args.attention_impl] if args.attention_impl else []
     jax_args += ["--int8"] if args.int8 else []
+    jax_args += ["--projections", args.projections]
     jax_args += ["--profile", args.profile] if args.profile else []
     for name in names:
         run = lambda part, extra: subprocess.run([sys.executable, "-m", "bench.latency", "--part", part,

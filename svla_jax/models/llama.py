@@ -5,6 +5,11 @@ RoPE (rotate-half convention, as HF), RMSNorm, optional grouped KV heads. The de
 embeddings and a boolean mask from `masks.attention_mask`, since the policy builds its own multimodal
 sequence. `remat` rematerialises each layer in the backward pass, keeping what `remat_policy`
 (a jax.checkpoint_policies name) saves.
+
+`LlamaConfig.fused_projections` is an inference layout: q/k/v as one `qkv_proj` and gate/up as one
+`gate_up_proj` (kernels concatenated along the output axis, as vLLM serves Llama), so a batch-1
+forward runs 3 GEMMs per layer instead of 5, each reading one larger weight, and passes 96 fewer
+arrays into the jitted call. `fuse_projections` converts merged (adapter-free) weights to it.
 """
 from __future__ import annotations
 
@@ -29,6 +34,7 @@ class LlamaConfig:
     mlp_dim: int = 11008
     rope_theta: float = 10000.0
     norm_eps: float = 1e-5
+    fused_projections: bool = False  # qkv_proj / gate_up_proj (inference layout; see fuse_projections)
 
     def __post_init__(self):
         if self.width % self.num_heads or self.num_heads % self.num_kv_heads:
@@ -79,9 +85,15 @@ class LlamaAttention(nn.Module):
         c = self.config
         batch, length, _ = x.shape
         dense = lambda features, name: Dense(features, use_bias=False, lora=self.lora, dtype=self.dtype, name=name)
-        q = dense(c.num_heads * c.head_dim, "q_proj")(x).reshape(batch, length, c.num_heads, c.head_dim)
-        k = dense(c.num_kv_heads * c.head_dim, "k_proj")(x).reshape(batch, length, c.num_kv_heads, c.head_dim)
-        v = dense(c.num_kv_heads * c.head_dim, "v_proj")(x).reshape(batch, length, c.num_kv_heads, c.head_dim)
+        q_width, kv_width = c.num_heads * c.head_dim, c.num_kv_heads * c.head_dim
+        if c.fused_projections:
+            qkv = dense(q_width + 2 * kv_width, "qkv_proj")(x)
+            q, k, v = jnp.split(qkv, [q_width, q_width + kv_width], axis=-1)
+        else:
+            q, k, v = (dense(q_width, "q_proj")(x), dense(kv_width, "k_proj")(x), dense(kv_width, "v_proj")(x))
+        q = q.reshape(batch, length, c.num_heads, c.head_dim)
+        k = k.reshape(batch, length, c.num_kv_heads, c.head_dim)
+        v = v.reshape(batch, length, c.num_kv_heads, c.head_dim)
         q, k = apply_rope(q, positions, c.rope_theta), apply_rope(k, positions, c.rope_theta)
         out = dot_product_attention(q, k, v, mask, self.attention_impl)
         return dense(c.width, "o_proj")(out.reshape(batch, length, c.num_heads * c.head_dim))
@@ -95,8 +107,11 @@ class LlamaMLP(nn.Module):
     @nn.compact
     def __call__(self, x):
         dense = lambda features, name: Dense(features, use_bias=False, lora=self.lora, dtype=self.dtype, name=name)
-        gate = dense(self.config.mlp_dim, "gate_proj")(x)
-        up = dense(self.config.mlp_dim, "up_proj")(x)
+        if self.config.fused_projections:
+            gate, up = jnp.split(dense(2 * self.config.mlp_dim, "gate_up_proj")(x), 2, axis=-1)
+        else:
+            gate = dense(self.config.mlp_dim, "gate_proj")(x)
+            up = dense(self.config.mlp_dim, "up_proj")(x)
         return dense(self.config.width, "down_proj")(nn.silu(gate) * up)
 
 
@@ -155,3 +170,34 @@ class Llama(nn.Module):
     def logits(self, hidden: jax.Array) -> jax.Array:
         """[B, T, D] -> [B, T, vocab]."""
         return self.lm_head(hidden)
+
+
+# fused name -> the separate projections it concatenates, in output order
+FUSED_PROJECTIONS = {("self_attn", "qkv_proj"): ("q_proj", "k_proj", "v_proj"),
+                     ("mlp", "gate_up_proj"): ("gate_proj", "up_proj")}
+
+
+def fuse_projections(llm_params: Any) -> dict:
+    """Llama params (separate q/k/v, gate/up) -> the `fused_projections=True` layout.
+
+    Each `kernel` [in, out_i] (and an int8 `kernel_scale` [out_i], see quantize.py) is concatenated
+    along the output axis. Adapters must be merged first (`lora.merge_lora`): an adapter on q_proj is
+    not an adapter on the fused matrix.
+    """
+    layers = {}
+    for name, layer in dict(llm_params).items():
+        if not name.startswith("layers_"):
+            layers[name] = layer
+            continue
+        layer = {block: dict(sub) for block, sub in dict(layer).items()}
+        for (block, fused), parts in FUSED_PROJECTIONS.items():
+            if fused in layer[block]:
+                raise ValueError(f"llm/{name}/{block} is already fused ({fused}); pass the separate layout")
+            leaves = [dict(layer[block].pop(part)) for part in parts]
+            if any(key.startswith("lora_") for leaf in leaves for key in leaf):
+                raise ValueError(f"llm/{name}/{block} carries LoRA adapters: call lora.merge_lora(params, lora) "
+                                 "before fuse_projections")
+            layer[block][fused] = {key: jnp.concatenate([leaf[key] for leaf in leaves], axis=-1)
+                                   for key in leaves[0]}
+        layers[name] = layer
+    return layers

@@ -30,7 +30,7 @@ from svla_jax.models import masks
 from svla_jax.models.action_heads import HEAD_KINDS, ActionHead, l1_loss
 from svla_jax.models.dense_fuser import DenseFusion
 from svla_jax.models.id_pruner import IDPruner
-from svla_jax.models.llama import Llama, LlamaConfig
+from svla_jax.models.llama import FUSED_PROJECTIONS, Llama, LlamaConfig
 from svla_jax.models.lora import NO_LORA, LoRAConfig
 from svla_jax.models.projectors import FusedProjector, MLPProjector, sparse_fuse
 from svla_jax.models.sa_pruner import SAPruner
@@ -104,6 +104,11 @@ class SemanticVLAConfig:
                 if block == stop and self.pruner(tower) == "sa":
                     raise ValueError(f"dense_fuser_pairs entry {pair} fuses after {tower}'s last used block, "
                                      f"whose patches nothing reads (its SA-Pruner keeps only aggregation tokens)")
+        if self.llm.fused_projections and any(
+                self.lora.applies_to(f"llm/layers_0/{block}/{name}") for block, name in FUSED_PROJECTIONS):
+            raise ValueError("model.llm.fused_projections is an inference layout for merged weights; LoRA "
+                             f"targets {self.lora.targets!r} would put adapters on the fused matrices: train "
+                             "with fused_projections=False, then merge_lora and fuse_projections")
         if list(self.dense_fuser_pairs) != sorted(self.dense_fuser_pairs):
             raise ValueError(f"dense_fuser_pairs must be in increasing order, got {self.dense_fuser_pairs}")
 
@@ -154,6 +159,10 @@ class SemanticVLAConfig:
     def without_lora(self) -> "SemanticVLAConfig":
         """The config to apply params produced by `lora.merge_lora`."""
         return dataclasses.replace(self, lora=NO_LORA)
+
+    def with_fused_projections(self) -> "SemanticVLAConfig":
+        """The config to apply params whose `llm` went through `llama.fuse_projections`."""
+        return dataclasses.replace(self, llm=dataclasses.replace(self.llm, fused_projections=True))
 
     @classmethod
     def from_dict(cls, model: Mapping[str, Any]) -> "SemanticVLAConfig":
