@@ -74,8 +74,7 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
     sys.path.insert(0, ROOT)
     from svla_jax.config_loader import load_config
     from svla_jax.models import SemanticVLA, SemanticVLAConfig, example_batch
-    from svla_jax.models.llama import fuse_projections
-    from svla_jax.models.lora import merge_lora
+    from svla_jax.models.deploy import inference_layout
 
     overrides = ["model.dtype=bfloat16", f"prompt_len={prompt_len}"]
     if attention_impl:
@@ -89,14 +88,14 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
     print(f"[{name}] random bf16 weights in {init_seconds:.1f} s", file=sys.stderr, flush=True)
     # Inference runs with the LoRA adapters merged into the base weights (as OFT deploys): one matmul per
     # linear layer instead of three, and the PyTorch reference has no adapters either.
-    lora, model_config = model_config.lora, model_config.without_lora()
-    if lora.enabled:
-        params = jax.jit(lambda p: merge_lora(p, lora))(params)
+    trained_config, model_config = model_config, model_config.without_lora()
+    if trained_config.lora.enabled:
+        params = jax.jit(lambda p: inference_layout(trained_config, p, fuse=False)[1])(params)
     for layout in layouts:
         if layout == "fused":  # the separate weights are not needed after this: donated, so freed
             with warnings.catch_warnings():  # (their shapes differ from the fused ones': none is reused)
                 warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
-                params = jax.jit(lambda p: {**p, "llm": fuse_projections(p["llm"])}, donate_argnums=0)(params)
+                params = jax.jit(lambda p: inference_layout(model_config, p)[1], donate_argnums=0)(params)
             model_config = model_config.with_fused_projections()
         model = SemanticVLA(model_config)
         run_params, action_error = params, None

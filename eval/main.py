@@ -47,6 +47,9 @@ def parse(argv: list[str]):
     p.add_argument("--video-trials", type=int, default=4, help="trials recorded in each task's GIF (0: none)")
     p.add_argument("--sim-cache", help="scene cache directory (default $SVLA_SIM_CACHE or ~/.cache/svla_jax/sim)")
     p.add_argument("--out", help="output directory (default <checkpoint>/eval)")
+    p.add_argument("--weights", choices=("inference", "trained"), default="inference",
+                   help="inference: LoRA merged into the base weights and the LLM's q/k/v, gate/up fused "
+                   "(the same policy, fewer matmuls); trained: the checkpoint's layout as it is")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(rest), overrides
 
@@ -162,7 +165,8 @@ def main(argv: list[str] | None = None) -> int:
 
         trial_ids = _worker_slice(args.worker, args.trials) if args.worker else range(args.trials)
         try:
-            policy = load_policy(args.checkpoint, config=args.config, assets=args.assets, overrides=overrides)
+            policy = load_policy(args.checkpoint, config=args.config, assets=args.assets, overrides=overrides,
+                                 inference_layout=args.weights == "inference")
         except (ValueError, ConfigError, PolicyLoadError, FileNotFoundError) as error:
             print(f"error: {error}", file=sys.stderr)
             return 2

@@ -9,6 +9,8 @@ dataset_statistics.json, llm_tokenizer/, text_tokenizer/). A `python -m svla_jax
 only weights, so it needs `config` (the variant it was ported for) and `assets` (a directory with
 dataset_statistics.json and the two tokenizer directories, e.g. the assets/ of any run on the same data).
 Config overrides (`model.dtype=bfloat16`, `model.attention_impl=cudnn`) apply to the model that runs.
+The policy runs in the inference layout (adapters merged, LLM projections fused: svla_jax/models/deploy.py)
+unless `inference_layout=False` (`python -m eval.main --weights trained`).
 """
 from __future__ import annotations
 
@@ -88,8 +90,10 @@ def _config_from_json(path: pathlib.Path) -> ml_collections.ConfigDict:
 
 
 def load_policy(checkpoint: str | pathlib.Path, *, config: str | None = None, assets: str | None = None,
-                overrides: Iterable[str] = ()) -> LoadedPolicy:
-    """See the module docstring. Errors name the path and what is missing."""
+                overrides: Iterable[str] = (), inference_layout: bool = True) -> LoadedPolicy:
+    """See the module docstring. Errors name the path and what is missing. `inference_layout` merges the
+    LoRA adapters and fuses the LLM's projections (svla_jax/models/deploy.py); False keeps the
+    checkpoint's layout."""
     path = pathlib.Path(checkpoint).expanduser().absolute()
     if not path.exists():
         raise PolicyLoadError(f"checkpoint {path} does not exist; give a training workdir, a "
@@ -116,6 +120,12 @@ def load_policy(checkpoint: str | pathlib.Path, *, config: str | None = None, as
         raise PolicyLoadError(f"{path} holds no checkpoint: expected <step>/params and <step>/assets (training), "
                               f"checkpoints/<step>/ under a workdir, or port_config.json (svla_jax.port)")
     model_config = SemanticVLAConfig.from_dict(cfg.model)
+    if inference_layout:
+        from svla_jax.models.deploy import inference_config
+        from svla_jax.models.deploy import inference_layout as to_inference_layout
+
+        trained_config, model_config = model_config, inference_config(model_config)
+        params = jax.jit(lambda p: to_inference_layout(trained_config, p)[1])(params)
     statistics = load_statistics(assets_dir)
     if not all((assets_dir / name).is_dir() for name in ("llm_tokenizer", "text_tokenizer")):
         raise PolicyLoadError(f"{assets_dir} lacks llm_tokenizer/ or text_tokenizer/ (saved with every training "

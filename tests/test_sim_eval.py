@@ -108,13 +108,34 @@ def test_a_ported_checkpoint_evaluates_like_the_training_checkpoint(run_dir, sin
     from eval.policy_loading import load_policy
     from svla_jax.port.checkpoint import save_ported
 
-    trained = load_policy(run_dir)
+    trained = load_policy(run_dir, inference_layout=False)  # the checkpoint's own layout, as a port writes it
     flat = {"/".join(k): np.asarray(v) for k, v in traverse_util.flatten_dict(jax.device_get(trained.params)).items()}
     save_ported(tmp_path / "port", flat, {"format": "test", "lora": {"mode": "keep", "rank": 4, "alpha": 8.0}})
     out = tmp_path / "ported"
     assert eval_main.main(["--checkpoint", str(tmp_path / "port"), "--config", config_path("semanticvla"),
                            "--assets", str(run_dir / "assets"), "--out", str(out)] + ARGS) == 0
     np.testing.assert_array_equal(iio.imread(single_eval / "spatial_00.png"), iio.imread(out / "spatial_00.png"))
+
+
+def test_the_inference_layout_acts_as_the_trained_one(run_dir):
+    # eval's default: adapters merged, LLM projections fused (svla_jax/models/deploy.py); same actions
+    import flax.traverse_util as traverse_util
+    import jax
+
+    from eval.policy_loading import load_policy
+    from svla_jax.models import example_batch
+
+    trained, deployed = load_policy(run_dir, inference_layout=False), load_policy(run_dir)
+    assert trained.model_config.lora.enabled and not deployed.model_config.lora.enabled
+    assert deployed.model_config.llm.fused_projections
+    paths = set(traverse_util.flatten_dict(deployed.params))
+    assert not any(p[-1].startswith("lora_") for p in paths)
+    assert ("llm", "layers_0", "self_attn", "qkv_proj", "kernel") in paths
+    batch = example_batch(trained.model_config, 3, trained.config.prompt_len, trained.config.text_len,
+                          key=jax.random.PRNGKey(4))
+    ours = deployed.model.apply({"params": deployed.params}, batch)
+    reference = trained.model.apply({"params": trained.params}, batch)
+    np.testing.assert_allclose(np.asarray(ours), np.asarray(reference), atol=1e-5)
 
 
 def test_a_corrupt_checkpoint_is_named(run_dir, tmp_path, capsys):
