@@ -46,7 +46,34 @@ def test_cudnn_gets_a_full_extent_bias(monkeypatch, mask_shape):
     attention.dot_product_attention(q, kv, kv, jnp.asarray(mask), "cudnn")
     bias = seen["bias"]
     assert seen["implementation"] == "cudnn" and seen["mask"] is None
-    assert bias.ndim == 4 and bias.shape[2:] == (5, 7) and bias.dtype == jnp.bfloat16
+    # 5 queries x 7 keys padded to 6 x 8 (even lengths for cuDNN's backward pass)
+    assert bias.ndim == 4 and bias.shape[2:] == (6, 8) and bias.dtype == jnp.bfloat16
     assert bias.shape[0] in (1, 3) and bias.shape[1] == 1
-    assert np.all(np.asarray(bias[..., :-1], np.float32) == 0)
-    assert np.all(np.asarray(bias[..., -1], np.float32) < -1e30)
+    assert np.all(np.asarray(bias[..., :5, :-2], np.float32) == 0)
+    assert np.all(np.asarray(bias[..., -2:], np.float32) < -1e30)  # the masked key and the padding key
+
+
+def test_cudnn_padding_to_even_lengths_keeps_values_and_gradients(monkeypatch):
+    # the cuDNN branch's padding and bias, computed by XLA's kernel instead (cuDNN needs a GPU)
+    real = jax.nn.dot_product_attention
+
+    def xla_instead(query, key, value, bias=None, mask=None, implementation=None):
+        assert implementation == "cudnn" and query.shape[1] % 2 == 0 and key.shape[1] % 2 == 0
+        return real(query, key, value, bias=bias, mask=mask, implementation="xla")
+
+    rng = np.random.default_rng(1)
+    q = jnp.asarray(rng.normal(size=(2, 5, 4, 8)), jnp.float32)
+    k = jnp.asarray(rng.normal(size=(2, 7, 2, 8)), jnp.float32)
+    v = jnp.asarray(rng.normal(size=(2, 7, 2, 8)), jnp.float32)
+    mask = rng.random((2, 1, 5, 7)) > 0.3
+    mask[..., 0] = True
+    mask = jnp.asarray(mask)
+    loss = lambda impl: lambda q, k, v: jnp.sum(attention.dot_product_attention(q, k, v, mask, impl) ** 2)
+    expected, expected_grads = jax.value_and_grad(loss("xla"), argnums=(0, 1, 2))(q, k, v)
+    monkeypatch.setattr(jax.nn, "dot_product_attention", xla_instead)
+    out = attention.dot_product_attention(q, k, v, mask, "cudnn")
+    assert out.shape == (2, 5, 4, 8)
+    value, grads = jax.value_and_grad(loss("cudnn"), argnums=(0, 1, 2))(q, k, v)
+    np.testing.assert_allclose(float(value), float(expected), rtol=1e-5)
+    for ours, reference in zip(grads, expected_grads):
+        np.testing.assert_allclose(np.asarray(ours), np.asarray(reference), rtol=1e-4, atol=1e-5)

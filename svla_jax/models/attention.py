@@ -26,7 +26,16 @@ def dot_product_attention(
         # [T, S] extent (a key-padding mask [B, 1, 1, S] is rejected); batch and heads may stay broadcast.
         mask = jnp.asarray(mask)
         mask = mask.reshape((1,) * (4 - mask.ndim) + mask.shape)
-        mask = jnp.broadcast_to(mask, mask.shape[:2] + (query.shape[1], key.shape[1]))
+        length = query.shape[1]
+        mask = jnp.broadcast_to(mask, mask.shape[:2] + (length, key.shape[1]))
+        # with a bias, cuDNN's backward pass takes only even sequence lengths ("Unsupported sequence length
+        # Q 293, KV 293": DINOv2's 261 tokens + 32 SA-Pruner tokens): pad one query row (dropped after) and
+        # one key (masked out)
+        pad_q, pad_kv = length % 2, key.shape[1] % 2
+        if pad_q or pad_kv:
+            query = jnp.pad(query, ((0, 0), (0, pad_q), (0, 0), (0, 0)))
+            key, value = (jnp.pad(x, ((0, 0), (0, pad_kv), (0, 0), (0, 0))) for x in (key, value))
+            mask = jnp.pad(mask, ((0, 0), (0, 0), (0, pad_q), (0, pad_kv)))
         bias = jnp.where(mask, 0.0, jnp.finfo(query.dtype).min / 2).astype(query.dtype)
-        return jax.nn.dot_product_attention(query, key, value, bias=bias, implementation="cudnn")
+        return jax.nn.dot_product_attention(query, key, value, bias=bias, implementation="cudnn")[:, :length]
     return jax.nn.dot_product_attention(query, key, value, mask=mask, implementation=implementation)
