@@ -76,15 +76,16 @@ case "$part" in
     ;;
   train)  # 0.8: leaves room for a sim-warm process started beside it (on an 80 GB H100 alone: TRAIN_MEM_FRACTION=0.95)
     export XLA_PYTHON_CLIENT_MEM_FRACTION=${TRAIN_MEM_FRACTION:-0.8}
-    # measured 2026-12-15 on an H200: jax 206 s (compile 164 s), torch_full + jax_llm + torch 100 s.
-    # WHICH=jax,torch_full,jax_llm,torch gives the LLM-alone pair too; the default compares XLA's
-    # attention with cuDNN flash attention on the full pipeline against its PyTorch reference
+    # measured on an H200: jax 206-253 s (compile 164-190 s), torch_full 37 s, jax_llm + torch 63 s.
+    # WHICH=jax,torch_full,jax_llm,torch gives the LLM-alone pair too; the default compares cuDNN flash
+    # attention with XLA's on the full pipeline against its PyTorch reference (cuDNN first: XLA's was
+    # measured on 2026-12-15 and 2026-12-16; the cuDNN run of 2026-12-16 failed on odd lengths, since fixed)
     # TRAIN_TIMEOUT / WHICH shrink the part to what device time is left (about 200 s per JAX measurement)
-    timeout "${TRAIN_TIMEOUT:-540}" python -m bench.train_step --which "${WHICH:-torch_full,jax,jax_cudnn}" --batch 16 --steps 10 \
+    timeout "${TRAIN_TIMEOUT:-540}" python -m bench.train_step --which "${WHICH:-torch_full,jax_cudnn,jax}" --batch 16 --steps 10 \
       --timeout 300 --profile /root/prof_train --out /root/train_out > "$OUT/train_step.log" 2>&1
     echo "train_step exit $?" >> "$OUT/status.txt"
     cp /root/train_out/summary.json "$OUT/train_summary.json"  # (at most 8 files come back: not each <which>.json)
-    for which in jax jax_cudnn jax_llm; do flat_trace "/root/prof_train/$which" "$OUT/train_$which.xplane.pb"; done
+    for which in jax_cudnn jax jax_llm; do flat_trace "/root/prof_train/$which" "$OUT/train_$which.xplane.pb"; done
     ;;
   sim-warm)  # compile MJX-warp's kernels (~250 s on a fresh machine, CPU-bound) into ~/.cache/warp in the
     # background (a new process session outlives the call), while another part measures; no GPU preallocation
