@@ -21,7 +21,6 @@ import statistics
 import subprocess
 import sys
 import time
-import warnings
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -74,7 +73,7 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
     sys.path.insert(0, ROOT)
     from svla_jax.config_loader import load_config
     from svla_jax.models import SemanticVLA, SemanticVLAConfig, example_batch
-    from svla_jax.models.deploy import inference_layout
+    from svla_jax.models.deploy import to_inference
 
     overrides = ["model.dtype=bfloat16", f"prompt_len={prompt_len}"]
     if attention_impl:
@@ -88,15 +87,8 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
     print(f"[{name}] random bf16 weights in {init_seconds:.1f} s", file=sys.stderr, flush=True)
     # Inference runs with the LoRA adapters merged into the base weights (as OFT deploys): one matmul per
     # linear layer instead of three, and the PyTorch reference has no adapters either.
-    trained_config, model_config = model_config, model_config.without_lora()
-    if trained_config.lora.enabled:
-        params = jax.jit(lambda p: inference_layout(trained_config, p, fuse=False)[1])(params)
-    for layout in layouts:
-        if layout == "fused":  # the separate weights are not needed after this: donated, so freed
-            with warnings.catch_warnings():  # (their shapes differ from the fused ones': none is reused)
-                warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
-                params = jax.jit(lambda p: inference_layout(model_config, p)[1], donate_argnums=0)(params)
-            model_config = model_config.with_fused_projections()
+    for layout in layouts:  # "separate" merges the adapters; "fused" then also fuses (the previous layout freed)
+        model_config, params = to_inference(model_config, params, fuse=layout == "fused")
         model = SemanticVLA(model_config)
         run_params, action_error = params, None
         if int8:  # weight-only int8, with its action error against the bf16 weights it came from
@@ -185,8 +177,7 @@ def main(argv=None):
     batches = [int(b) for b in args.batches.split(",")]
     names = args.configs.split(",")
     layouts = tuple(args.projections.split(","))
-    if not set(layouts) <= {"separate", "fused"} or len(set(layouts)) != len(layouts) or \
-            (layouts.count("fused") and layouts.index("fused") != len(layouts) - 1):
+    if layouts not in (("separate",), ("fused",), ("separate", "fused")):
         parser.error(f"--projections {args.projections!r}: use separate, fused or separate,fused")
     if args.part == "jax":
         for name in names:

@@ -121,11 +121,9 @@ def load_policy(checkpoint: str | pathlib.Path, *, config: str | None = None, as
                               f"checkpoints/<step>/ under a workdir, or port_config.json (svla_jax.port)")
     model_config = SemanticVLAConfig.from_dict(cfg.model)
     if inference_layout:
-        from svla_jax.models.deploy import inference_config
-        from svla_jax.models.deploy import inference_layout as to_inference_layout
+        from svla_jax.models.deploy import to_inference
 
-        trained_config, model_config = model_config, inference_config(model_config)
-        params = jax.jit(lambda p: to_inference_layout(trained_config, p)[1])(params)
+        model_config, params = to_inference(model_config, params)
     statistics = load_statistics(assets_dir)
     if not all((assets_dir / name).is_dir() for name in ("llm_tokenizer", "text_tokenizer")):
         raise PolicyLoadError(f"{assets_dir} lacks llm_tokenizer/ or text_tokenizer/ (saved with every training "

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from svla_jax.models import SemanticVLA, SemanticVLAConfig
+from svla_jax.models import SemanticVLA
 from svla_jax.models.llama import Llama, LlamaConfig, fuse_projections
 from svla_jax.models.lora import LoRAConfig, merge_lora
 from svla_jax.models.quantize import quantize_int8
@@ -68,5 +68,4 @@ def test_config_rejects_lora_on_fused_projections():
         dataclasses.replace(model_config, llm=dataclasses.replace(model_config.llm, fused_projections=True))
     # adapters elsewhere (the towers only) are fine
     towers_only = LoRAConfig(rank=4, alpha=8.0, targets=r"^(dino|siglip)/")
-    SemanticVLAConfig(**{**{f.name: getattr(model_config, f.name) for f in dataclasses.fields(model_config)},
-                         "lora": towers_only}).with_fused_projections()
+    dataclasses.replace(model_config, lora=towers_only).with_fused_projections()
