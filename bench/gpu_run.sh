@@ -81,7 +81,10 @@ case "$part" in
     # attention with XLA's on the full pipeline against its PyTorch reference (cuDNN first: XLA's was
     # measured on 2026-12-15 and 2026-12-16; the cuDNN run of 2026-12-16 failed on odd lengths, since fixed)
     # TRAIN_TIMEOUT / WHICH shrink the part to what device time is left (about 200 s per JAX measurement)
-    timeout "${TRAIN_TIMEOUT:-540}" python -m bench.train_step --which "${WHICH:-torch_full,jax_cudnn,jax}" --batch 16 --steps 10 \
+    # first, cuDNN attention against XLA's at the step's shapes (values, gradients, time; ~30 s)
+    timeout 90 python -m bench.attention_check --out "$OUT/attention_check.jsonl" > "$OUT/attention_check.log" 2>&1
+    echo "attention_check exit $?" >> "$OUT/status.txt"
+    timeout "${TRAIN_TIMEOUT:-500}" python -m bench.train_step --which "${WHICH:-torch_full,jax_cudnn,jax}" --batch 16 --steps 10 \
       --timeout 300 --profile /root/prof_train --out /root/train_out > "$OUT/train_step.log" 2>&1
     echo "train_step exit $?" >> "$OUT/status.txt"
     cp /root/train_out/summary.json "$OUT/train_summary.json"  # (at most 8 files come back: not each <which>.json)

@@ -19,7 +19,9 @@ writes DIR/<which>.json plus DIR/summary.json:
            adapters in fp32 (PEFT's default), bf16 autocast, torch.optim.AdamW; B sequences of the
            policy's LLM length; loss on the action placeholders' hidden states as in the policy
 
-Figures per measurement: step_ms (median of --steps timed steps after warm-up), samples_per_s,
+Figures per measurement: step_ms (median of --steps timed steps after warm-up, each synchronised),
+samples_per_s, pipelined_step_ms / pipelined_samples_per_s (--steps more steps dispatched back to back,
+one sync at the end: a training loop's steady state, host work overlapping the device's),
 peak_memory_gib (device allocator peak), and for JAX: model_tflops_per_step (XLA's cost analysis of
 the lowered step: the FLOPs of the program as written), mfu (= those FLOPs / step time / the chip's
 dense bf16 peak), compile_s. `--flops-only` prints the FLOPs without weights or compiling (any machine).
@@ -98,6 +100,18 @@ def _time_steps(run_step, steps: int, sync) -> list[float]:
         sync()
         times.append(time.perf_counter() - start)
     return times
+
+
+def _time_pipelined(run_step, steps: int, sync) -> float:
+    """Seconds per step with `steps` steps dispatched back to back and one sync at the end: as a training
+    loop runs (the host prepares step n+1 while the device computes step n), so per-step host overhead
+    that _time_steps exposes is hidden wherever the device is the bottleneck."""
+    sync()
+    start = time.perf_counter()
+    for _ in range(steps):
+        run_step()
+    sync()
+    return (time.perf_counter() - start) / steps
 
 
 def _flops(cost) -> float:
@@ -197,6 +211,7 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
     jax.block_until_ready(holder["metrics"])
     times = _time_steps(run, steps, lambda: jax.block_until_ready(holder["metrics"]))
     step_s = statistics.median(times)
+    pipelined_s = _time_pipelined(run, steps, lambda: jax.block_until_ready(holder["metrics"]))
     if profile:  # 2 more steps under the profiler (a trace file stays under 16 MiB compressed):
         # python -m bench.profile_summary DIR --calls 2
         with jax.profiler.trace(profile):
@@ -216,6 +231,7 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
         remat=remat, params_total=int(n_total), params_trainable=int(n_trainable),
         step_ms=round(1e3 * step_s, 2), step_ms_all=[round(1e3 * t, 2) for t in times],
         samples_per_s=round(batch_size / step_s, 2), compile_s=round(compile_s, 1), init_s=round(init_s, 1),
+        pipelined_step_ms=round(1e3 * pipelined_s, 2), pipelined_samples_per_s=round(batch_size / pipelined_s, 2),
         model_tflops_per_step=round(model_flops / 1e12, 3),
         compiled_xla_tflops_per_step=round(compiled_flops / 1e12, 3),
         model_tflops_per_s=round(model_flops / step_s / 1e12, 1),
@@ -250,11 +266,13 @@ def _time_torch_steps(model, loss_of, batch_size: int, steps: int, device: str) 
         torch.cuda.reset_peak_memory_stats()
     times = _time_steps(run, steps, sync)
     step_s = statistics.median(times)
+    pipelined_s = _time_pipelined(run, steps, sync)
     return dict(
         device=torch.cuda.get_device_name() if device == "cuda" else "cpu", torch=torch.__version__,
         params_trainable=int(sum(p.numel() for p in trainable)),
         batch=batch_size, step_ms=round(1e3 * step_s, 2), step_ms_all=[round(1e3 * t, 2) for t in times],
         samples_per_s=round(batch_size / step_s, 2),
+        pipelined_step_ms=round(1e3 * pipelined_s, 2), pipelined_samples_per_s=round(batch_size / pipelined_s, 2),
         peak_memory_gib=round(torch.cuda.max_memory_allocated() / 2**30, 2) if device == "cuda" else None,
         loss=float(holder["loss"].detach()),
     )
@@ -371,6 +389,9 @@ def with_speedups(summary: dict) -> dict:
         if "samples_per_s" in summary.get(ours, {}) and "samples_per_s" in summary.get(reference, {}):
             summary[f"speedup_{ours}_vs_{reference}"] = round(
                 summary[ours]["samples_per_s"] / summary[reference]["samples_per_s"], 3)
+        if "pipelined_samples_per_s" in summary.get(ours, {}) and "pipelined_samples_per_s" in summary.get(reference, {}):
+            summary[f"pipelined_speedup_{ours}_vs_{reference}"] = round(
+                summary[ours]["pipelined_samples_per_s"] / summary[reference]["pipelined_samples_per_s"], 3)
     return summary
 
 

@@ -53,7 +53,7 @@ def semanticvla() -> ml_collections.ConfigDict:
         eos_id=2,
         similarity_noise_std=0.1,
         dtype="bfloat16",
-        attention_impl=None,
+        attention_impl="auto",  # cuDNN flash attention on a GPU (bf16), XLA's choice on CPU / fp32
         remat=False,
         remat_policy="nothing_saveable",  # jax.checkpoint_policies name, used when remat=True
         lora=dict(rank=64, alpha=128.0, targets=LORA_TARGETS),

@@ -77,3 +77,52 @@ def test_cudnn_padding_to_even_lengths_keeps_values_and_gradients(monkeypatch):
     np.testing.assert_allclose(float(value), float(expected), rtol=1e-5)
     for ours, reference in zip(grads, expected_grads):
         np.testing.assert_allclose(np.asarray(ours), np.asarray(reference), rtol=1e-4, atol=1e-5)
+
+
+def test_cudnn_without_mask_pads_odd_lengths_keeps_values_and_gradients(monkeypatch):
+    # DINOv2's 293 tokens in training: padded to 294, the padding key excluded by a key length
+    real = jax.nn.dot_product_attention
+    seen = {}
+
+    def xla_instead(query, key, value, bias=None, mask=None, key_value_seq_lengths=None, implementation=None):
+        assert implementation == "cudnn" and bias is None and mask is None
+        seen.update(shape=(query.shape[1], key.shape[1]), kv_lengths=np.asarray(key_value_seq_lengths))
+        return real(query, key, value, key_value_seq_lengths=key_value_seq_lengths, implementation="xla")
+
+    rng = np.random.default_rng(2)
+    q = jnp.asarray(rng.normal(size=(3, 7, 4, 8)), jnp.float32)
+    k = jnp.asarray(rng.normal(size=(3, 7, 2, 8)), jnp.float32)
+    v = jnp.asarray(rng.normal(size=(3, 7, 2, 8)), jnp.float32)
+    loss = lambda impl: lambda q, k, v: jnp.sum(jnp.sin(attention.dot_product_attention(q, k, v, None, impl)))
+    expected, expected_grads = jax.value_and_grad(loss("xla"), argnums=(0, 1, 2))(q, k, v)
+    np.testing.assert_allclose(np.asarray(attention.dot_product_attention(q, k, v)),
+                               _reference(*map(np.asarray, (q, k, v)), np.ones((1, 1, 7, 7), bool)), rtol=1e-5, atol=1e-5)
+    monkeypatch.setattr(jax.nn, "dot_product_attention", xla_instead)
+    value, grads = jax.value_and_grad(loss("cudnn"), argnums=(0, 1, 2))(q, k, v)
+    assert seen["shape"] == (8, 8) and seen["kv_lengths"].tolist() == [7, 7, 7]
+    np.testing.assert_allclose(float(value), float(expected), rtol=1e-5)
+    for ours, reference in zip(grads, expected_grads):
+        assert ours.shape == reference.shape
+        np.testing.assert_allclose(np.asarray(ours), np.asarray(reference), rtol=1e-4, atol=1e-5)
+
+
+def test_auto_takes_cudnn_only_on_a_gpu_in_half_precision(monkeypatch):
+    assert attention.resolve_implementation("auto", jnp.bfloat16) is None  # this backend: CPU
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert attention.resolve_implementation("auto", jnp.bfloat16) == "cudnn"
+    assert attention.resolve_implementation("auto", jnp.float16) == "cudnn"
+    assert attention.resolve_implementation("auto", jnp.float32) is None  # cuDNN's flash kernels: half only
+    assert attention.resolve_implementation("xla", jnp.bfloat16) == "xla"
+    with pytest.raises(ValueError, match="'flash' is not one of"):
+        attention.resolve_implementation("flash", jnp.bfloat16)
+
+
+def test_configs_default_to_auto_and_reject_an_unknown_attention_impl():
+    from svla_jax.config_loader import load_config
+    from svla_jax.models.policy import SemanticVLAConfig
+    from tests.model_helpers import config_path
+
+    assert SemanticVLAConfig.from_dict(load_config(config_path("semanticvla")).model).attention_impl == "auto"
+    config = load_config(config_path("semanticvla"), ["--config.model.attention_impl=flash"])
+    with pytest.raises(ValueError, match="attention_impl='flash' is not one of"):
+        SemanticVLAConfig.from_dict(config.model)

@@ -9,6 +9,7 @@ def test_train_step_bench_runs_on_a_data_by_fsdp_mesh():
     assert result["devices"] == 4 and result["mesh"] == {"data": 2, "fsdp": 2}
     assert result["batch"] == 4 and result["batch_per_device"] == 1
     assert len(result["peak_memory_gib_per_device"]) == 4 and result["samples_per_s"] > 0
+    assert result["pipelined_samples_per_s"] > 0 and result["pipelined_step_ms"] > 0
     assert result["loss"] == result["loss"]  # finite, not NaN
 
 
@@ -57,8 +58,10 @@ def test_measurement_names_select_the_step_and_attention_kernel():
 
 
 def test_speedups_are_the_samples_per_second_ratio_of_measured_pairs_only():
-    summary = {"torch_full": {"samples_per_s": 40.0}, "jax": {"samples_per_s": 50.0},
+    summary = {"torch_full": {"samples_per_s": 40.0, "pipelined_samples_per_s": 42.0},
+               "jax": {"samples_per_s": 50.0, "pipelined_samples_per_s": 63.0},
                "jax_cudnn": {"error": "timed out"}, "speedup_jax_vs_torch_full": 9.9}
     out = train_step.with_speedups(summary)
     assert out["speedup_jax_vs_torch_full"] == 1.25  # recomputed, not the stale value
+    assert out["pipelined_speedup_jax_vs_torch_full"] == 1.5
     assert "speedup_jax_cudnn_vs_torch_full" not in out and "speedup_jax_llm_vs_torch" not in out

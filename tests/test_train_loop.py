@@ -165,6 +165,33 @@ def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(data_dir, tmp
     pipeline.close()
 
 
+def test_nan_found_a_step_late_still_names_its_step_and_saves_nothing_after(data_dir, tmp_path):
+    # no callbacks, checkpoints every 3 steps: step 4's metrics are read only after step 5 is dispatched
+    config = _config(data_dir, tmp_path / "cache", **{"train.num_steps": 6, "checkpoint.every_steps": 3})
+    from svla_jax.data.pipeline import DataPipeline
+
+    pipeline = DataPipeline(loop.data_config(config))
+    dispatched = []
+
+    def batches(start):
+        for step in range(start, 10**6):
+            batch = pipeline.batch(step)
+            if step == 4:
+                batch["proprio"] = np.full_like(batch["proprio"], np.nan)
+            dispatched.append(step)
+            yield batch
+
+    with pytest.raises(loop.NonFiniteLossError, match="at step 4") as info:
+        loop.train(config, tmp_path / "run", batches=batches, progress=False)
+    assert dispatched[-1] == 5  # step 5 ran before step 4's loss was read
+    assert "step 3 in" in str(info.value)
+    steps = sorted(int(p.name) for p in (tmp_path / "run" / "checkpoints").iterdir() if p.name.isdigit())
+    assert steps == [3]  # the end-of-run checkpoint (6) was never written
+    records = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in records] == [0, 1, 2, 3]  # every finite step logged, in order
+    pipeline.close()
+
+
 def test_cli_reports_a_bad_config_key(tmp_path, capsys):
     from train import main
 

@@ -221,27 +221,46 @@ def train(config, workdir: str | pathlib.Path, *, batches: Callable[[int], Itera
     from svla_jax.data.placement import place_on_mesh
 
     losses = []
+
+    def finish(step: int, metrics) -> bool:
+        """The host side of a dispatched step: check, log, callbacks, checkpoint. True: stop."""
+        metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
+        if not math.isfinite(metrics["loss"]):
+            checkpoints.wait()
+            raise NonFiniteLossError(
+                f"the loss is {metrics['loss']} at step {step}: training stopped. The last good checkpoint is "
+                f"step {checkpoints.latest_step()} in {checkpoints.directory} (kept); lower "
+                f"train.learning_rate or check the data of step {step}, then rerun to resume from it")
+        losses.append(metrics["loss"])
+        logger.log(step, metrics)
+        done = step + 1
+        stop = any([bool(callback(done, state, metrics)) for callback in callbacks])
+        if done % every == 0 or done == num_steps or stop:
+            checkpoints.save(done, {"step": state.step, "trainable": state.trainable, "opt_state": state.opt_state},
+                             merge_params(state.trainable, state.frozen), assets_dir)
+        if stop:
+            report(f"stopped by a callback after step {done}")
+        return stop
+
     try:
+        # A step's metrics are read after the next step is dispatched, so the host's work (reading them,
+        # logging, the next batch) overlaps the device's instead of idling it between steps. A step that
+        # saves a checkpoint, or any step when callbacks watch the state, is finished before the next
+        # dispatch (the next step donates this step's state). A non-finite loss found one step late has
+        # only reached an unsaved state: the last checkpoint saved is still a good one.
+        pending = None
         for step in range(start, num_steps):
             batch = place_on_mesh(next(iterator), setup.mesh)
             state, metrics = setup.step(state, batch, rng)
-            metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
-            if not math.isfinite(metrics["loss"]):
-                checkpoints.wait()
-                raise NonFiniteLossError(
-                    f"the loss is {metrics['loss']} at step {step}: training stopped. The last good checkpoint is "
-                    f"step {checkpoints.latest_step()} in {checkpoints.directory} (kept); lower "
-                    f"train.learning_rate or check the data of step {step}, then rerun to resume from it")
-            losses.append(metrics["loss"])
-            logger.log(step, metrics)
+            if pending is not None:
+                finish(*pending)  # never stops: a stopping step is finished at once (below)
+                pending = None
             done = step + 1
-            stop = any([bool(callback(done, state, metrics)) for callback in callbacks])
-            if done % every == 0 or done == num_steps or stop:
-                checkpoints.save(done, {"step": state.step, "trainable": state.trainable, "opt_state": state.opt_state},
-                                 merge_params(state.trainable, state.frozen), assets_dir)
-            if stop:
-                report(f"stopped by a callback after step {done}")
-                break
+            if callbacks or done % every == 0 or done == num_steps:
+                if finish(step, metrics):
+                    break
+            else:
+                pending = (step, metrics)
     finally:
         checkpoints.close()
         curve = logger.close()

@@ -1,13 +1,28 @@
 """Scaled dot-product attention shared by every transformer in the model.
 
 One place decides the kernel: `implementation=None` lets XLA pick (fused on GPU where it can),
-'cudnn' forces cuDNN flash attention (bf16/fp16 on GPU), 'xla' the plain einsum path.
+'cudnn' forces cuDNN flash attention (bf16/fp16 on GPU), 'xla' the plain einsum path, and 'auto'
+(the configs' default) takes cuDNN on a GPU for bf16/fp16 inputs and None otherwise (on an H100 the
+full-size train step runs faster with it and 12 GiB smaller: docs/BENCHMARKS.md, "Train step").
 Logits and softmax are computed in fp32 whatever the input dtype.
 """
 from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+
+
+IMPLEMENTATIONS = (None, "xla", "cudnn", "auto")
+
+
+def resolve_implementation(implementation: str | None, dtype) -> str | None:
+    """'auto' -> 'cudnn' on a GPU for half-precision inputs, else None; other values unchanged."""
+    if implementation not in IMPLEMENTATIONS:
+        raise ValueError(f"attention implementation {implementation!r} is not one of {IMPLEMENTATIONS}")
+    if implementation == "auto":
+        half = jnp.dtype(dtype) in (jnp.dtype(jnp.bfloat16), jnp.dtype(jnp.float16))
+        return "cudnn" if half and jax.default_backend() == "gpu" else None
+    return implementation
 
 
 def dot_product_attention(
@@ -21,6 +36,7 @@ def dot_product_attention(
     broadcastable to [B, N, T, S] (True = attend) -> [B, T, N, H]."""
     if query.shape[2] % key.shape[2]:
         raise ValueError(f"{query.shape[2]} query heads are not a multiple of {key.shape[2]} KV heads")
+    implementation = resolve_implementation(implementation, query.dtype)
     if implementation == "cudnn" and mask is not None:
         # cuDNN takes an additive bias rather than an arbitrary boolean mask, and only one with the full
         # [T, S] extent (a key-padding mask [B, 1, 1, S] is rejected); batch and heads may stay broadcast.
@@ -38,4 +54,14 @@ def dot_product_attention(
             mask = jnp.pad(mask, ((0, 0), (0, 0), (0, pad_q), (0, pad_kv)))
         bias = jnp.where(mask, 0.0, jnp.finfo(query.dtype).min / 2).astype(query.dtype)
         return jax.nn.dot_product_attention(query, key, value, bias=bias, implementation="cudnn")[:, :length]
+    if implementation == "cudnn" and (query.shape[1] % 2 or key.shape[1] % 2):
+        # no mask, odd lengths (DINOv2: 261 + 32 = 293 tokens): cuDNN's training kernels reject them too
+        # (jax 0.11). Pad to even; the padding key is excluded by a key length (cuDNN's padding mask, no
+        # bias to read), the padding query row is dropped.
+        length, kv_length = query.shape[1], key.shape[1]
+        query = jnp.pad(query, ((0, 0), (0, length % 2), (0, 0), (0, 0)))
+        key, value = (jnp.pad(x, ((0, 0), (0, kv_length % 2), (0, 0), (0, 0))) for x in (key, value))
+        kv_lengths = jnp.full((query.shape[0],), kv_length, jnp.int32)
+        return jax.nn.dot_product_attention(query, key, value, key_value_seq_lengths=kv_lengths,
+                                            implementation="cudnn")[:, :length]
     return jax.nn.dot_product_attention(query, key, value, mask=mask, implementation=implementation)

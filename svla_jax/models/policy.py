@@ -28,6 +28,7 @@ import jax.numpy as jnp
 
 from svla_jax.models import masks
 from svla_jax.models.action_heads import HEAD_KINDS, ActionHead, l1_loss
+from svla_jax.models.attention import IMPLEMENTATIONS
 from svla_jax.models.dense_fuser import DenseFusion
 from svla_jax.models.id_pruner import IDPruner
 from svla_jax.models.llama import FUSED_PROJECTIONS, Llama, LlamaConfig
@@ -90,6 +91,9 @@ class SemanticVLAConfig:
             raise ValueError(f"action_head={self.action_head!r} is not one of {HEAD_KINDS}")
         if self.attention not in masks.MODES:
             raise ValueError(f"attention={self.attention!r} is not one of {masks.MODES}")
+        if self.attention_impl not in IMPLEMENTATIONS:
+            raise ValueError(f"attention_impl={self.attention_impl!r} is not one of {IMPLEMENTATIONS} ('auto': "
+                             "cuDNN flash attention on a GPU in bf16/fp16, XLA's choice otherwise)")
         if self.dtype not in DTYPES:
             raise ValueError(f"dtype={self.dtype!r} is not one of {tuple(DTYPES)}")
         if self.pruned and self.dino.num_patches % self.sparsification_ratio:
