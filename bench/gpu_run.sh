@@ -42,9 +42,10 @@ flat_trace() {
 SCENE=${SCENE:-/root/scene/00}
 if [ -d .gpu_scene/00 ] && [ ! -d "$SCENE" ]; then mkdir -p "$(dirname "$SCENE")" && cp -r .gpu_scene/00 "$SCENE"; fi
 case "$part" in
-  latency)  # XLA's default attention (measured 2026-12-15), then semanticvla at batch 1 with cuDNN attention
+  latency)  # XLA's attention (as measured 2026-12-15: --attention-impl xla; the configs now default to auto = cuDNN),
+    # then semanticvla at batch 1 with cuDNN attention
     timeout 420 python -m bench.latency --torch --configs "${CONFIGS:-semanticvla,semanticvla_lite}" \
-      --batches 1,8,64 --runs 50 \
+      --batches 1,8,64 --runs 50 --attention-impl xla \
       --out "$OUT/latency.jsonl" > "$OUT/latency.log" 2>&1
     echo "latency exit $?" >> "$OUT/status.txt"
     timeout 120 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn --batches 1 --runs 50 \
@@ -56,16 +57,19 @@ case "$part" in
     export XLA_PYTHON_CLIENT_MEM_FRACTION=0.8  # room for a sim-warm beside it
     # (docs/BENCHMARKS.md, "Batch 1 on an H200"); summarise here: python -m bench.profile_summary DIR --calls 5
     # PROBE_MODES / PROBE_INT8=0 / PROBE_PROJECTIONS=fused shrink it to what device time is left (each
-    # mode: about 60-80 s per layout)
+    # mode: about 60-80 s per layout); PROBE_PACK=both also measures each layout with its vectors packed
+    # (deploy.pack_vectors: 540 weight arrays instead of 1,395)
     for mode in ${PROBE_MODES:-default off}; do
       flags=""; [ "$mode" = off ] && flags="--xla_gpu_enable_command_buffer="
       # each mode: the LLM's separate q/k/v, gate/up weights, then the fused layout (llama.fuse_projections)
       XLA_FLAGS="$flags" timeout 200 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn \
-        --batches 1 --runs 50 --projections "${PROBE_PROJECTIONS:-separate,fused}" --profile "/root/prof_$mode" \
+        --batches 1 --runs 50 --projections "${PROBE_PROJECTIONS:-separate,fused}" --pack-vectors "${PROBE_PACK:-no}" \
+        --profile "/root/prof_$mode" \
         --out "$OUT/latency_probe.jsonl" > "$OUT/latency_$mode.log" 2>&1
       echo "latency-probe $mode exit $?" >> "$OUT/status.txt"
       flat_trace "/root/prof_$mode/semanticvla_b1" "$OUT/semanticvla_b1_cmdbuf_$mode.xplane.pb"
       flat_trace "/root/prof_$mode/semanticvla_b1_fused" "$OUT/semanticvla_b1_fused_cmdbuf_$mode.xplane.pb"
+      flat_trace "/root/prof_$mode/semanticvla_b1_fused_packed" "$OUT/semanticvla_b1_fused_packed_cmdbuf_$mode.xplane.pb"
     done
     # weight-only int8 (half the weight bytes; its action error against bf16 is in the JSON line)
     if [ "${PROBE_INT8:-1}" = 1 ]; then

@@ -2,7 +2,7 @@
 
     python -m bench.latency [--configs semanticvla,semanticvla_lite,openvla_oft] [--batches 1,8,64]
                             [--runs 50] [--prompt-len 24] [--attention-impl cudnn] [--int8] [--torch]
-                            [--projections separate,fused]
+                            [--projections separate,fused] [--pack-vectors no|yes|both]
                             [--profile TRACE_DIR]
                             [--out results.json]
 
@@ -64,16 +64,18 @@ def random_bf16_params(model, model_config, prompt_len: int, text_len: int):
 
 
 def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attention_impl: str | None, out,
-              int8: bool = False, profile: str | None = None, layouts: tuple[str, ...] = ("separate",)):
+              int8: bool = False, profile: str | None = None, layouts: tuple[str, ...] = ("separate",),
+              packings: tuple[bool, ...] = (False,)):
     """layouts: "separate" (q/k/v, gate/up as in the checkpoint) and/or "fused" (llama.fuse_projections),
-    measured back to back on the same weights."""
+    measured back to back on the same weights; packings: each layout with its weight arrays as they are
+    (False) and/or with the 0-/1-D ones packed into one array per dtype (True: deploy.pack_vectors)."""
     import jax
     import jax.numpy as jnp
 
     sys.path.insert(0, ROOT)
     from svla_jax.config_loader import load_config
     from svla_jax.models import SemanticVLA, SemanticVLAConfig, example_batch
-    from svla_jax.models.deploy import to_inference
+    from svla_jax.models.deploy import pack_vectors, to_inference
 
     overrides = ["model.dtype=bfloat16", f"prompt_len={prompt_len}"]
     if attention_impl:
@@ -99,28 +101,36 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
             apply = jax.jit(lambda p, b: model.apply({"params": p}, b))
             error = jnp.abs(apply(run_params, check) - apply(params, check))
             action_error = dict(mean=float(error.mean()), max=float(error.max()))
-        num_arrays = len(jax.tree.leaves(run_params))
-        forward = jax.jit(lambda p, b: model.apply({"params": p}, b))
-        for batch_size in batches:
-            batch = example_batch(model_config, batch_size, prompt_len, config.text_len, key=jax.random.PRNGKey(1))
-            start = time.time()
-            compiled = forward.lower(run_params, batch).compile()
-            compile_seconds = time.time() - start
-            print(f"[{name}] {layout} batch {batch_size} compiled in {compile_seconds:.1f} s", file=sys.stderr,
-                  flush=True)
-            seconds = _median_seconds(lambda: jax.block_until_ready(compiled(run_params, batch)), runs)
-            if profile:  # a few more calls under the profiler: python -m bench.profile_summary reads it
-                suffix = "" if layout == "separate" else f"_{layout}"
-                with jax.profiler.trace(os.path.join(profile, f"{name.replace(':', '_')}_b{batch_size}{suffix}")):
-                    for _ in range(5):
-                        jax.block_until_ready(compiled(run_params, batch))
-            _emit(dict(framework="jax", config=name, batch=batch_size, latency_ms=round(seconds * 1e3, 3),
-                       actions_per_s=round(batch_size * model_config.action_chunk / seconds, 1),
-                       llm_seq_len=model_config.seq_len(prompt_len), compile_s=round(compile_seconds, 1),
-                       init_s=round(init_seconds, 1), attention_impl=attention_impl or "default",
-                       weights="int8" if int8 else "bf16", lora="merged", projections=layout,
-                       weight_arrays=num_arrays, int8_action_error_vs_bf16=action_error,
-                       device=str(jax.devices()[0].device_kind), jax=jax.__version__), out)
+        for packed in packings:
+            if packed:
+                call_params, unpack = pack_vectors(run_params)
+                forward = jax.jit(lambda p, b, unpack=unpack: model.apply({"params": unpack(p)}, b))
+            else:
+                call_params = run_params
+                forward = jax.jit(lambda p, b: model.apply({"params": p}, b))
+            label = layout + ("+packed" if packed else "")
+            for batch_size in batches:
+                batch = example_batch(model_config, batch_size, prompt_len, config.text_len, key=jax.random.PRNGKey(1))
+                start = time.time()
+                compiled = forward.lower(call_params, batch).compile()
+                compile_seconds = time.time() - start
+                print(f"[{name}] {label} batch {batch_size} compiled in {compile_seconds:.1f} s", file=sys.stderr,
+                      flush=True)
+                seconds = _median_seconds(lambda: jax.block_until_ready(compiled(call_params, batch)), runs)
+                if profile:  # a few more calls under the profiler: python -m bench.profile_summary reads it
+                    suffix = "".join(f"_{part}" for part in label.split("+") if part != "separate")
+                    with jax.profiler.trace(os.path.join(profile, f"{name.replace(':', '_')}_b{batch_size}{suffix}")):
+                        for _ in range(5):
+                            jax.block_until_ready(compiled(call_params, batch))
+                _emit(dict(framework="jax", config=name, batch=batch_size, latency_ms=round(seconds * 1e3, 3),
+                           actions_per_s=round(batch_size * model_config.action_chunk / seconds, 1),
+                           llm_seq_len=model_config.seq_len(prompt_len), compile_s=round(compile_seconds, 1),
+                           init_s=round(init_seconds, 1), attention_impl=model_config.attention_impl or "default",
+                           weights="int8" if int8 else "bf16", lora="merged", projections=layout,
+                           vectors_packed=packed, weight_arrays=len(jax.tree.leaves(call_params)),
+                           int8_action_error_vs_bf16=action_error,
+                           device=str(jax.devices()[0].device_kind), jax=jax.__version__), out)
+            del call_params
         del run_params
 
 
@@ -157,18 +167,25 @@ def bench_torch(name: str, batches: list[int], runs: int, prompt_len: int, out, 
                    timm=timm.__version__, transformers=transformers.__version__), out)
 
 
+PACKINGS = {"no": (False,), "yes": (True,), "both": (False, True)}
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--configs", default="semanticvla,semanticvla_lite,openvla_oft")
     parser.add_argument("--batches", default="1,8,64")
     parser.add_argument("--runs", type=int, default=50)
     parser.add_argument("--prompt-len", type=int, default=24)
-    parser.add_argument("--attention-impl", default=None, choices=[None, "xla", "cudnn"])
+    parser.add_argument("--attention-impl", default=None, choices=[None, "xla", "cudnn", "auto"],
+                        help="model.attention_impl (default: the config's, 'auto')")
     parser.add_argument("--torch", action="store_true", help="also measure the PyTorch eager reference")
     parser.add_argument("--int8", action="store_true", help="weight-only int8 (reports its action error vs bf16)")
     parser.add_argument("--projections", default="separate",
                         help="LLM weight layout(s), comma list: separate (q/k/v, gate/up) and/or fused "
                         "(qkv_proj, gate_up_proj: llama.fuse_projections), measured back to back")
+    parser.add_argument("--pack-vectors", default="no", choices=["no", "yes", "both"],
+                        help="pack the 0-/1-D weight arrays into one per dtype (deploy.pack_vectors); both: "
+                        "each layout without, then with")
     parser.add_argument("--profile", help="JAX: also write a profiler trace per (config, batch) under this "
                         "directory (summarise it with python -m bench.profile_summary)")
     parser.add_argument("--part", choices=["jax", "torch"], default=None, help=argparse.SUPPRESS)
@@ -182,7 +199,7 @@ def main(argv=None):
     if args.part == "jax":
         for name in names:
             bench_jax(name, batches, args.runs, args.prompt_len, args.attention_impl, args.out, args.int8,
-                      args.profile, layouts)
+                      args.profile, layouts, PACKINGS[args.pack_vectors])
         return
     if args.part == "torch":
         for name in names:
@@ -194,7 +211,7 @@ def main(argv=None):
     common += ["--out", args.out] if args.out else []
     jax_args = ["--attention-impl", args.attention_impl] if args.attention_impl else []
     jax_args += ["--int8"] if args.int8 else []
-    jax_args += ["--projections", args.projections]
+    jax_args += ["--projections", args.projections, "--pack-vectors", args.pack_vectors]
     jax_args += ["--profile", args.profile] if args.profile else []
     for name in names:
         run = lambda part, extra: subprocess.run([sys.executable, "-m", "bench.latency", "--part", part,

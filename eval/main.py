@@ -3,7 +3,7 @@
     python -m eval.main --checkpoint runs/svla                           # LIBERO-Spatial, 10 tasks x 50 trials
     python -m eval.main --checkpoint runs/svla --suite all --out runs/svla/eval
     python -m eval.main --checkpoint ported/oft --config configs/openvla_oft.py --assets runs/x/assets \\
-        --suite goal --config.model.attention_impl=cudnn
+        --suite goal --config.model.attention_impl=xla   # (default 'auto': cuDNN on a GPU in bf16)
 
 Each task runs its trials as parallel MJX worlds (trial i starts from LIBERO's packaged initial state i),
 with physics, rendering, the policy and the BDDL success checks in one jitted program

@@ -7,13 +7,24 @@ LoRA adapters are folded into their base kernels (`lora.merge_lora`: one matmul 
 of three) and the LLM's q/k/v and gate/up projections are concatenated (`llama.fuse_projections`: three
 GEMMs per layer instead of five). Evaluation (`python -m eval.main`) and the latency benchmark run this
 layout; training keeps the separate, adapter-carrying one (PEFT's, which the porting tables map).
+
+    packed, unpack = pack_vectors(params)                      # fewer arrays for each call to carry
+    forward = jax.jit(lambda packed, batch: model.apply({"params": unpack(packed)}, batch))
+
+Every array argument of a jitted call costs host time on each call (the full model has 1,395 weight
+arrays; at batch 1 the host's part before the first kernel is 3-5 ms). `pack_vectors` concatenates
+the 0-/1-D ones (biases, norm scales, layer scales: 856 of them, 1.8 M values) into one flat array per
+dtype; `unpack` slices them back inside the jitted function, where XLA fuses each slice into its
+consumer. The matrices stay separate arrays, so no GEMM reads a slice.
 """
 from __future__ import annotations
 
+import math
 import warnings
-from typing import Any
+from typing import Any, Callable
 
 import jax
+import jax.numpy as jnp
 
 from svla_jax.models.llama import fuse_projections
 from svla_jax.models.lora import merge_lora
@@ -46,3 +57,36 @@ def to_inference(model_config: SemanticVLAConfig, params: Any, fuse: bool = True
         warnings.filterwarnings("ignore", message="Some donated buffers were not usable")
         params = jax.jit(lambda p: inference_layout(model_config, p, fuse)[1], donate_argnums=0)(params)
     return inference_config(model_config, fuse), params
+
+
+def pack_vectors(params: Any) -> tuple[dict, Callable[[dict], Any]]:
+    """params -> (packed, unpack). packed = {"matrices": [the >= 2-D leaves], "vectors": {dtype name: flat
+    [n]}}; unpack(packed) rebuilds a tree equal to params (static slices: call it inside the jitted
+    function that consumes the tree)."""
+    leaves, treedef = jax.tree.flatten(params)
+    slots, matrices, vectors, sizes = [], [], {}, {}
+    for leaf in leaves:
+        if jnp.ndim(leaf) <= 1:
+            name = jnp.dtype(leaf.dtype).name
+            offset = sizes.get(name, 0)
+            slots.append((name, offset, tuple(jnp.shape(leaf))))
+            vectors.setdefault(name, []).append(leaf)
+            sizes[name] = offset + math.prod(jnp.shape(leaf))
+        else:
+            slots.append(len(matrices))
+            matrices.append(leaf)
+    flat = jax.jit(lambda groups: {name: jnp.concatenate([jnp.ravel(v) for v in group])
+                                   for name, group in groups.items()})(vectors)
+
+    def unpack(packed: dict) -> Any:
+        rebuilt = []
+        for slot in slots:
+            if isinstance(slot, int):
+                rebuilt.append(packed["matrices"][slot])
+            else:
+                name, offset, shape = slot
+                size = math.prod(shape)
+                rebuilt.append(jax.lax.slice(packed["vectors"][name], (offset,), (offset + size,)).reshape(shape))
+        return jax.tree.unflatten(treedef, rebuilt)
+
+    return {"matrices": matrices, "vectors": flat}, unpack

@@ -1,0 +1,50 @@
+"""svla_jax/models/deploy.py: the inference layout's packed vectors (fewer arrays per call), and the
+latency benchmark's JAX part on a tiny config with both packings."""
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from svla_jax.models import SemanticVLA
+from svla_jax.models.deploy import inference_layout, pack_vectors
+
+from model_helpers import tiny
+
+
+def test_pack_vectors_round_trip_and_counts():
+    tree = {"a": {"kernel": jnp.arange(6.0).reshape(2, 3), "bias": jnp.arange(3.0)},
+            "scale": jnp.asarray(2.5), "ids": jnp.arange(4, dtype=jnp.int32), "h": jnp.ones(5, jnp.bfloat16)}
+    packed, unpack = pack_vectors(tree)
+    assert len(packed["matrices"]) == 1
+    assert {k: v.shape for k, v in packed["vectors"].items()} == {"float32": (4,), "int32": (4,), "bfloat16": (5,)}
+    rebuilt = jax.jit(unpack)(packed)
+    assert jax.tree.structure(rebuilt) == jax.tree.structure(tree)
+    for ours, original in zip(jax.tree.leaves(rebuilt), jax.tree.leaves(tree)):
+        assert ours.shape == original.shape and ours.dtype == original.dtype
+        np.testing.assert_array_equal(np.asarray(ours, np.float32), np.asarray(original, np.float32))
+
+
+def test_packed_policy_acts_like_the_unpacked_one():
+    _, model_config, _, params, batch = tiny("semanticvla")
+    config, inference_params = inference_layout(model_config, params)
+    model = SemanticVLA(config)
+    packed, unpack = pack_vectors(inference_params)
+    n_before, n_after = len(jax.tree.leaves(inference_params)), len(jax.tree.leaves(packed))
+    assert n_after < n_before / 2  # most of the policy's arrays are biases, norm and layer scales
+    reference = jax.jit(lambda p, b: model.apply({"params": p}, b))(inference_params, batch)
+    ours = jax.jit(lambda p, b: model.apply({"params": unpack(p)}, b))(packed, batch)
+    np.testing.assert_allclose(np.asarray(ours), np.asarray(reference), rtol=1e-6, atol=1e-6)
+
+
+def test_latency_bench_measures_both_packings(tmp_path):
+    from bench import latency
+
+    out = tmp_path / "latency.jsonl"
+    latency.bench_jax("semanticvla:tiny", [1], runs=2, prompt_len=8, attention_impl=None, out=str(out),
+                      layouts=("fused",), packings=(False, True))
+    lines = [json.loads(line) for line in out.read_text().splitlines()]
+    assert [line["vectors_packed"] for line in lines] == [False, True]
+    assert all(line["projections"] == "fused" and line["latency_ms"] > 0 for line in lines)
+    assert lines[1]["weight_arrays"] < lines[0]["weight_arrays"]
+    assert lines[0]["attention_impl"] == "auto"  # the config's default (XLA's choice on this CPU)
