@@ -14,12 +14,12 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from bench.latency import _median_seconds
 from svla_jax.models.attention import dot_product_attention
 
 # (name, batch, query length, heads, KV heads, head dim, mask kind): the full-size train step at batch 16
@@ -38,16 +38,6 @@ def _mask(kind: str | None, batch: int, length: int, rng: np.random.Generator):
     return jnp.asarray(causal[None, None] & valid[:, None, None, :])
 
 
-def _median_ms(fn, *args, runs: int = 20) -> float:
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(runs):
-        start = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - start)
-    return round(float(np.median(times)) * 1e3, 3)
-
-
 def check(name, batch, length, heads, kv_heads, head_dim, mask_kind, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     q, k, v = (jnp.asarray(rng.normal(size=(batch, length, n, head_dim)), jnp.bfloat16)
@@ -64,7 +54,8 @@ def check(name, batch, length, heads, kv_heads, head_dim, mask_kind, seed: int =
         step = jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2), has_aux=True))
         (_, out), grads = step(q, k, v)
         outputs[impl] = [np.asarray(x, np.float32) for x in (out, *grads)]
-        result[f"fwd_bwd_ms_{impl or 'xla'}"] = _median_ms(step, q, k, v)
+        seconds = _median_seconds(lambda: jax.block_until_ready(step(q, k, v)), runs=20, warmup=1)
+        result[f"fwd_bwd_ms_{impl or 'xla'}"] = round(seconds * 1e3, 3)
     for label, ours, ref in zip(("out", "dq", "dk", "dv"), outputs["cudnn"], outputs[None]):
         valid = np.isfinite(ref).all() and np.isfinite(ours).all()
         result[f"rel_err_{label}"] = (round(float(np.abs(ours - ref).max() / max(np.abs(ref).max(), 1e-6)), 5)

@@ -386,12 +386,11 @@ def with_speedups(summary: dict) -> dict:
     summary = {k: v for k, v in summary.items() if not k.startswith("speedup_")}
     for ours in JAX_WHICH:
         reference = REFERENCE[split_which(ours)[0]]
-        if "samples_per_s" in summary.get(ours, {}) and "samples_per_s" in summary.get(reference, {}):
-            summary[f"speedup_{ours}_vs_{reference}"] = round(
-                summary[ours]["samples_per_s"] / summary[reference]["samples_per_s"], 3)
-        if "pipelined_samples_per_s" in summary.get(ours, {}) and "pipelined_samples_per_s" in summary.get(reference, {}):
-            summary[f"pipelined_speedup_{ours}_vs_{reference}"] = round(
-                summary[ours]["pipelined_samples_per_s"] / summary[reference]["pipelined_samples_per_s"], 3)
+        for prefix in ("", "pipelined_"):  # step-synced, then back-to-back steps
+            rate = f"{prefix}samples_per_s"
+            if rate in summary.get(ours, {}) and rate in summary.get(reference, {}):
+                summary[f"{prefix}speedup_{ours}_vs_{reference}"] = round(
+                    summary[ours][rate] / summary[reference][rate], 3)
     return summary
 
 

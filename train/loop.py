@@ -222,8 +222,12 @@ def train(config, workdir: str | pathlib.Path, *, batches: Callable[[int], Itera
 
     losses = []
 
-    def finish(step: int, metrics) -> bool:
-        """The host side of a dispatched step: check, log, callbacks, checkpoint. True: stop."""
+    def checkpoint_due(done: int) -> bool:
+        return done % every == 0 or done == num_steps
+
+    def finish(step: int, metrics, state) -> bool:
+        """The host side of a dispatched step: check, log, callbacks, checkpoint. True: stop. `state` is
+        the state after `step`, or None for a step finished late (no callbacks, no checkpoint due)."""
         metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
         if not math.isfinite(metrics["loss"]):
             checkpoints.wait()
@@ -235,7 +239,7 @@ def train(config, workdir: str | pathlib.Path, *, batches: Callable[[int], Itera
         logger.log(step, metrics)
         done = step + 1
         stop = any([bool(callback(done, state, metrics)) for callback in callbacks])
-        if done % every == 0 or done == num_steps or stop:
+        if checkpoint_due(done) or stop:
             checkpoints.save(done, {"step": state.step, "trainable": state.trainable, "opt_state": state.opt_state},
                              merge_params(state.trainable, state.frozen), assets_dir)
         if stop:
@@ -253,11 +257,10 @@ def train(config, workdir: str | pathlib.Path, *, batches: Callable[[int], Itera
             batch = place_on_mesh(next(iterator), setup.mesh)
             state, metrics = setup.step(state, batch, rng)
             if pending is not None:
-                finish(*pending)  # never stops: a stopping step is finished at once (below)
+                finish(*pending, None)  # never stops: a stopping step is finished at once (below)
                 pending = None
-            done = step + 1
-            if callbacks or done % every == 0 or done == num_steps:
-                if finish(step, metrics):
+            if callbacks or checkpoint_due(step + 1):
+                if finish(step, metrics, state):
                     break
             else:
                 pending = (step, metrics)

@@ -37,31 +37,30 @@ def dot_product_attention(
     if query.shape[2] % key.shape[2]:
         raise ValueError(f"{query.shape[2]} query heads are not a multiple of {key.shape[2]} KV heads")
     implementation = resolve_implementation(implementation, query.dtype)
-    if implementation == "cudnn" and mask is not None:
-        # cuDNN takes an additive bias rather than an arbitrary boolean mask, and only one with the full
-        # [T, S] extent (a key-padding mask [B, 1, 1, S] is rejected); batch and heads may stay broadcast.
-        mask = jnp.asarray(mask)
-        mask = mask.reshape((1,) * (4 - mask.ndim) + mask.shape)
-        length = query.shape[1]
-        mask = jnp.broadcast_to(mask, mask.shape[:2] + (length, key.shape[1]))
-        # with a bias, cuDNN's backward pass takes only even sequence lengths ("Unsupported sequence length
-        # Q 293, KV 293": DINOv2's 261 tokens + 32 SA-Pruner tokens): pad one query row (dropped after) and
-        # one key (masked out)
-        pad_q, pad_kv = length % 2, key.shape[1] % 2
-        if pad_q or pad_kv:
-            query = jnp.pad(query, ((0, 0), (0, pad_q), (0, 0), (0, 0)))
-            key, value = (jnp.pad(x, ((0, 0), (0, pad_kv), (0, 0), (0, 0))) for x in (key, value))
-            mask = jnp.pad(mask, ((0, 0), (0, 0), (0, pad_q), (0, pad_kv)))
-        bias = jnp.where(mask, 0.0, jnp.finfo(query.dtype).min / 2).astype(query.dtype)
-        return jax.nn.dot_product_attention(query, key, value, bias=bias, implementation="cudnn")[:, :length]
-    if implementation == "cudnn" and (query.shape[1] % 2 or key.shape[1] % 2):
-        # no mask, odd lengths (DINOv2: 261 + 32 = 293 tokens): cuDNN's training kernels reject them too
-        # (jax 0.11). Pad to even; the padding key is excluded by a key length (cuDNN's padding mask, no
-        # bias to read), the padding query row is dropped.
+    if implementation == "cudnn":
+        # cuDNN's training kernels take only even sequence lengths (jax 0.11; "Unsupported sequence length
+        # Q 293, KV 293": DINOv2's 261 tokens + 32 SA-Pruner tokens): pad one query row (dropped after)
+        # and one key (masked out)
         length, kv_length = query.shape[1], key.shape[1]
-        query = jnp.pad(query, ((0, 0), (0, length % 2), (0, 0), (0, 0)))
-        key, value = (jnp.pad(x, ((0, 0), (0, kv_length % 2), (0, 0), (0, 0))) for x in (key, value))
-        kv_lengths = jnp.full((query.shape[0],), kv_length, jnp.int32)
-        return jax.nn.dot_product_attention(query, key, value, key_value_seq_lengths=kv_lengths,
-                                            implementation="cudnn")[:, :length]
+        pad_q, pad_kv = length % 2, kv_length % 2
+        if pad_q:
+            query = jnp.pad(query, ((0, 0), (0, 1), (0, 0), (0, 0)))
+        if pad_kv:
+            key, value = (jnp.pad(x, ((0, 0), (0, 1), (0, 0), (0, 0))) for x in (key, value))
+        if mask is not None:
+            # cuDNN takes an additive bias rather than an arbitrary boolean mask, and only one with the full
+            # [T, S] extent (a key-padding mask [B, 1, 1, S] is rejected); batch and heads may stay broadcast.
+            mask = jnp.asarray(mask)
+            mask = mask.reshape((1,) * (4 - mask.ndim) + mask.shape)
+            mask = jnp.broadcast_to(mask, mask.shape[:2] + (length, kv_length))
+            mask = jnp.pad(mask, ((0, 0), (0, 0), (0, pad_q), (0, pad_kv)))
+            bias = jnp.where(mask, 0.0, jnp.finfo(query.dtype).min / 2).astype(query.dtype)
+            out = jax.nn.dot_product_attention(query, key, value, bias=bias, implementation="cudnn")
+        elif pad_kv:  # the padding key excluded by a key length (cuDNN's padding mask: no bias to read)
+            kv_lengths = jnp.full((query.shape[0],), kv_length, jnp.int32)
+            out = jax.nn.dot_product_attention(query, key, value, key_value_seq_lengths=kv_lengths,
+                                               implementation="cudnn")
+        else:
+            out = jax.nn.dot_product_attention(query, key, value, implementation="cudnn")
+        return out[:, :length]
     return jax.nn.dot_product_attention(query, key, value, mask=mask, implementation=implementation)
