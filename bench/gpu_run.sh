@@ -83,7 +83,7 @@ case "$part" in
     # measured on an H200: jax 206-253 s (compile 164-190 s), torch_full 37 s, jax_llm + torch 63 s.
     # WHICH=jax,torch_full,jax_llm,torch gives the LLM-alone pair too; the default compares cuDNN flash
     # attention with XLA's on the full pipeline against its PyTorch reference (cuDNN first: XLA's was
-    # measured on 2026-12-15 and 2026-12-16; the cuDNN run of 2026-12-16 failed on odd lengths, since fixed)
+    # measured on 2026-12-15 and 2026-12-16; cuDNN on an H100 on 2026-12-16, after the odd-length fix)
     # TRAIN_TIMEOUT / WHICH shrink the part to what device time is left (about 200 s per JAX measurement)
     # first, cuDNN attention against XLA's at the step's shapes (values, gradients, time; ~30 s)
     timeout 90 python -m bench.attention_check --out "$OUT/attention_check.jsonl" > "$OUT/attention_check.log" 2>&1
