@@ -86,12 +86,23 @@ case "$part" in
     # measured on 2026-12-15 and 2026-12-16; cuDNN on an H100 on 2026-12-16, after the odd-length fix)
     # TRAIN_TIMEOUT / WHICH shrink the part to what device time is left (about 200 s per JAX measurement)
     # first, cuDNN attention against XLA's at the step's shapes (values, gradients, time; ~30 s)
-    timeout 90 python -m bench.attention_check --out "$OUT/attention_check.jsonl" > "$OUT/attention_check.log" 2>&1
-    echo "attention_check exit $?" >> "$OUT/status.txt"
+    # (ATTENTION_CHECK=0 skips it)
+    if [ "${ATTENTION_CHECK:-1}" = 1 ]; then
+      timeout 90 python -m bench.attention_check --out "$OUT/attention_check.jsonl" > "$OUT/attention_check.log" 2>&1
+      echo "attention_check exit $?" >> "$OUT/status.txt"
+    fi
     timeout "${TRAIN_TIMEOUT:-500}" python -m bench.train_step --which "${WHICH:-torch_full,jax_cudnn,jax}" --batch 16 --steps 10 \
       --timeout 300 --profile /root/prof_train --out /root/train_out > "$OUT/train_step.log" 2>&1
     echo "train_step exit $?" >> "$OUT/status.txt"
     cp /root/train_out/summary.json "$OUT/train_summary.json"  # (at most 8 files come back: not each <which>.json)
+    # BASELINE_MULTIPLE=1: the cuDNN step once more with model.sequence_multiple=1 (no token padding), the
+    # same-machine baseline for the aligned token counts (~230 s)
+    if [ -n "${BASELINE_MULTIPLE:-}" ]; then
+      timeout 280 python -m bench.train_step --which jax_cudnn --sequence-multiple "$BASELINE_MULTIPLE" --batch 16 \
+        --steps 10 --timeout 270 --out /root/train_out_base > "$OUT/train_step_base.log" 2>&1
+      echo "train_step baseline exit $?" >> "$OUT/status.txt"
+      cp /root/train_out_base/summary.json "$OUT/train_summary_base.json"
+    fi
     for which in jax_cudnn jax jax_llm; do flat_trace "/root/prof_train/$which" "$OUT/train_$which.xplane.pb"; done
     ;;
   sim-warm)  # compile MJX-warp's kernels (~250 s on a fresh machine, CPU-bound) into ~/.cache/warp in the

@@ -126,7 +126,7 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
                            actions_per_s=round(batch_size * model_config.action_chunk / seconds, 1),
                            llm_seq_len=model_config.seq_len(prompt_len), compile_s=round(compile_seconds, 1),
                            init_s=round(init_seconds, 1), attention_impl=model_config.attention_impl or "default",
-                           weights="int8" if int8 else "bf16", lora="merged", projections=layout,
+                           sequence_multiple=model_config.token_multiple, weights="int8" if int8 else "bf16", lora="merged", projections=layout,
                            vectors_packed=packed, weight_arrays=len(jax.tree.leaves(call_params)),
                            int8_action_error_vs_bf16=action_error,
                            device=str(jax.devices()[0].device_kind), jax=jax.__version__), out)

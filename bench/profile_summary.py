@@ -11,6 +11,12 @@ kernel stream is cut into segments wherever the GPU sat idle for over --gap-us, 
 a call (a CUDA-graph update on the host, a host sync) shows as a segment boundary. Kernels are
 grouped by kind (GEMM, attention, other fusions, copies) and the top ones by total time are listed.
 
+`--by-source` attributes kernels to model code: the trace carries each program's optimised HLO, and an
+XLA kernel is named after its HLO instruction, whose metadata holds the JAX op path
+("jit(train_step)/transpose(jvp(SemanticVLA))/llm/layers_3/mlp/mul"). Layer indices are folded
+("layers_N") so a group sums over layers. Library kernels (cuBLAS, cuDNN) carry no HLO name and are
+grouped by kernel name.
+
 The XPlane protobuf comes from tensorflow (`tensorflow.tsl.profiler.protobuf.xplane_pb2`), which the
 development install has and the GPU machine lacks: fetch the trace and summarise it here.
 """
@@ -57,9 +63,43 @@ def _graph_id_reader(plane):
                                if st.metadata_id == graph_stat), None)
 
 
-def summarise_plane(plane, calls: int | None = None, gap_us: float = 200.0) -> dict | None:
+def kernel_sources(space) -> dict[str, str]:
+    """{kernel name: JAX op path} for every HLO instruction of the programs in the trace's metadata plane
+    (XLA names a fusion's kernel after the instruction, '.' and '-' as '_')."""
+    from tensorflow.compiler.xla.service import hlo_pb2
+
+    sources = {}
+    for plane in space.planes:
+        if plane.name != "/host:metadata":
+            continue
+        stat_names = {key: meta.name for key, meta in plane.stat_metadata.items()}
+        for meta in plane.event_metadata.values():
+            for stat in meta.stats:
+                if stat_names.get(stat.metadata_id) != "Hlo Proto" or not stat.bytes_value:
+                    continue
+                module = hlo_pb2.HloProto.FromString(stat.bytes_value).hlo_module
+                for computation in module.computations:
+                    for instruction in computation.instructions:
+                        if instruction.metadata.op_name:
+                            key = re.sub(r"[.\-]", "_", instruction.name)
+                            sources.setdefault(key, instruction.metadata.op_name)
+    return sources
+
+
+def source_group(op_path: str) -> str:
+    """'jit(step)/transpose(jvp(M))/llm/layers_3/mlp/mul' -> 'bwd llm/layers_N/mlp/mul' (the jit and
+    autodiff wrappers dropped, layer indices folded; 'bwd' where the op belongs to the backward pass)."""
+    backward = "transpose(" in op_path
+    parts = [p for p in op_path.split("/") if not re.match(r"^(jit\(|jvp\(|transpose\()", p)]
+    path = re.sub(r"_\d+(?=/|$)", "_N", "/".join(parts))
+    return ("bwd " if backward else "") + path
+
+
+def summarise_plane(plane, calls: int | None = None, gap_us: float = 200.0,
+                    sources: dict[str, str] | None = None) -> dict | None:
     """calls: how many program executions the trace holds (default: the 'XLA Modules' line's count,
-    else the number of idle-separated segments). Segments: runs of kernels with no idle gap over gap_us."""
+    else the number of idle-separated segments). Segments: runs of kernels with no idle gap over gap_us.
+    sources (kernel_sources): also group the kernel time by model code ('by_source')."""
     names = {key: meta.name for key, meta in plane.event_metadata.items()}
     graph_id = _graph_id_reader(plane)
     kernels, modules = [], []
@@ -92,7 +132,13 @@ def summarise_plane(plane, calls: int | None = None, gap_us: float = 200.0) -> d
             table[key][1] += stop - start
     per_call_ms = lambda ps: round(ps / calls / 1e9, 3)
     span_ps = sum(seg_end(seg) - seg[0][0] for seg in segments)
-    return dict(
+    by_source = collections.defaultdict(lambda: [0, 0])
+    if sources is not None:
+        for start, stop, name, _ in kernels:
+            group = source_group(sources[name]) if name in sources else f"[{kind_of(name)}] {name[:60]}"
+            by_source[group][0] += 1
+            by_source[group][1] += stop - start
+    summary = dict(
         plane=plane.name, calls=calls, module_names=sorted({n for _, _, n, _ in modules})[:5],
         kernels_per_call=round(len(kernels) / calls, 1),
         kernel_ms_per_call=per_call_ms(sum(stop - start for start, stop, _, _ in kernels)),
@@ -111,6 +157,10 @@ def summarise_plane(plane, calls: int | None = None, gap_us: float = 200.0) -> d
                           ms_per_call=per_call_ms(ps), mean_us=round(ps / count / 1e6, 2))
                      for name, (count, ps) in sorted(by_name.items(), key=lambda kv: -kv[1][1])],
     )
+    if sources is not None:
+        summary["by_source"] = [dict(source=group, calls_per_call=round(count / calls, 1), ms_per_call=per_call_ms(ps))
+                                for group, (count, ps) in sorted(by_source.items(), key=lambda kv: -kv[1][1])]
+    return summary
 
 
 HOST_SPANS = (  # host spans per call, each the outermost event of its kind (names as jax 0.10/0.11 emit them)
@@ -138,7 +188,7 @@ def host_span_totals_ps(space) -> dict:
 
 
 def summarise(trace_dir: str, plane_prefix: str = "/device:GPU", calls: int | None = None,
-              gap_us: float = 200.0) -> list[dict]:
+              gap_us: float = 200.0, by_source: bool = False) -> list[dict]:
     from tensorflow.tsl.profiler.protobuf import xplane_pb2
 
     root = pathlib.Path(trace_dir)
@@ -150,9 +200,10 @@ def summarise(trace_dir: str, plane_prefix: str = "/device:GPU", calls: int | No
         raw = file.read_bytes()
         space = xplane_pb2.XSpace.FromString(lzma.decompress(raw) if file.suffix == ".xz" else raw)
         host_ps = host_span_totals_ps(space)
+        sources = kernel_sources(space) if by_source else None
         for plane in space.planes:
             if plane.name.startswith(plane_prefix):
-                summary = summarise_plane(plane, calls, gap_us)
+                summary = summarise_plane(plane, calls, gap_us, sources)
                 if summary:
                     summary.update({key: round(ps / summary["calls"] / 1e9, 3) if ps else None
                                     for key, ps in host_ps.items()})
@@ -169,8 +220,10 @@ def main(argv=None) -> int:
                         "default: the trace's 'XLA Modules' count, else its idle-separated segments")
     parser.add_argument("--gap-us", type=float, default=200.0, help="idle time that separates segments")
     parser.add_argument("--json", help="also write the full summary here")
+    parser.add_argument("--by-source", action="store_true", help="also group kernel time by the JAX op path "
+                        "of each kernel's HLO instruction (model code), layer indices folded")
     args = parser.parse_args(argv)
-    summaries = summarise(args.trace_dir, args.plane_prefix, args.calls, args.gap_us)
+    summaries = summarise(args.trace_dir, args.plane_prefix, args.calls, args.gap_us, args.by_source)
     if not summaries:
         print(f"no kernel streams in planes starting with {args.plane_prefix!r}", file=sys.stderr)
         return 1
@@ -189,6 +242,10 @@ def main(argv=None) -> int:
         for k in s["top_kernels"][:args.top]:
             print(f"  {k['ms_per_call']:8.3f} ms {k['calls_per_call']:6.1f}x {k['mean_us']:8.2f} us  "
                   f"[{k['kind']}] {k['name']}")
+        if "by_source" in s:
+            print("  by source (model code):")
+            for k in s["by_source"][:args.top]:
+                print(f"  {k['ms_per_call']:8.3f} ms {k['calls_per_call']:6.1f}x  {k['source']}")
     if args.json:
         pathlib.Path(args.json).write_text(json.dumps(summaries, indent=1))
     return 0

@@ -47,7 +47,8 @@ TINY_PROMPT_LEN, TINY_TEXT_LEN = 40, 24  # = configs/common.py tiny()
 PEAK_BF16_FLOPS = {"H100": 989.4e12, "H200": 989.4e12, "A100": 312e12}  # dense, SXM
 
 
-def model_config(tiny: bool, remat: bool = False, attention_impl: str | None = None):
+def model_config(tiny: bool, remat: bool = False, attention_impl: str | None = None,
+                 sequence_multiple: int | None = None):
     from svla_jax.models.llama import llama2_7b
     from svla_jax.models.lora import LoRAConfig
     from svla_jax.models.policy import SemanticVLAConfig
@@ -67,7 +68,8 @@ def model_config(tiny: bool, remat: bool = False, attention_impl: str | None = N
         llm = dataclasses.replace(llm, vocab_size=1024, width=64, depth=2, num_heads=4, num_kv_heads=2, mlp_dim=128)
         lora, pairs = LoRAConfig(rank=4, alpha=8.0, targets=LORA_TARGETS), ((0, 0),)
     return SemanticVLAConfig(dino=dino, siglip=siglip, text=text, llm=llm, dense_fuser_pairs=pairs, dtype=dtype,
-                             lora=lora, remat=remat, attention_impl=attention_impl)
+                             lora=lora, remat=remat, attention_impl=attention_impl,
+                             sequence_multiple=sequence_multiple)
 
 
 REFERENCE = {"jax": "torch_full", "jax_llm": "torch"}  # each JAX step -> its like-for-like PyTorch measurement
@@ -120,7 +122,8 @@ def _flops(cost) -> float:
 
 
 def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, devices: int = 1,
-              fsdp: int = 1, flops_only: bool = False, profile: str | None = None) -> dict:
+              fsdp: int = 1, flops_only: bool = False, profile: str | None = None,
+              sequence_multiple: int | None = None) -> dict:
     """batch_size is per device: the global batch is batch_size * devices, over a (devices / fsdp, fsdp)
     ('data', 'fsdp') mesh of the first `devices` devices."""
     import jax
@@ -136,7 +139,7 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
     from train.step import jit_train_step, make_train_step
 
     step_kind, attention_impl = split_which(which)
-    cfg = model_config(tiny, remat, attention_impl)
+    cfg = model_config(tiny, remat, attention_impl, sequence_multiple)
     opt, schedule = optim.make_optimizer(train_config()), optim.learning_rate_schedule(train_config())
     key = jax.random.PRNGKey(0)
     if devices > len(jax.devices()) or devices % fsdp:
@@ -227,7 +230,7 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
     return dict(
         which=which, attention_impl=attention_impl or "default", device=device.device_kind, jax=jax.__version__, batch=batch_size,
         batch_per_device=per_device_batch, devices=devices, mesh=dict(data=devices // fsdp, fsdp=fsdp),
-        llm_seq_len=seq_len,
+        llm_seq_len=seq_len, sequence_multiple=cfg.token_multiple if step_kind == "jax" else None,
         remat=remat, params_total=int(n_total), params_trainable=int(n_trainable),
         step_ms=round(1e3 * step_s, 2), step_ms_all=[round(1e3 * t, 2) for t in times],
         samples_per_s=round(batch_size / step_s, 2), compile_s=round(compile_s, 1), init_s=round(init_s, 1),
@@ -338,6 +341,8 @@ def main(argv=None) -> int:
     parser.add_argument("--fsdp", type=int, default=1, help="JAX: size of the mesh's fsdp axis")
     parser.add_argument("--flops-only", action="store_true", help="JAX: only the step's FLOPs (lowered, no weights)")
     parser.add_argument("--profile", help="JAX: a jax.profiler trace of 2 steps per measurement under DIR/<which>")
+    parser.add_argument("--sequence-multiple", type=int, help="JAX full step: model.sequence_multiple (token "
+                        "sequences padded once to a multiple of it; default: the config's auto, 8 with cuDNN)")
     parser.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one measurement in this process
     parser.add_argument("--timeout", type=int, default=400, help="seconds per measurement")
     args = parser.parse_args(argv)
@@ -350,7 +355,8 @@ def main(argv=None) -> int:
             result = bench_torch_full(args.batch, args.steps, args.tiny)
         else:
             result = bench_jax(args.one, args.batch, args.steps, args.tiny, args.remat, args.devices, args.fsdp,
-                               args.flops_only, os.path.join(args.profile, args.one) if args.profile else None)
+                               args.flops_only, os.path.join(args.profile, args.one) if args.profile else None,
+                               args.sequence_multiple)
         (out / f"{args.one}.json").write_text(json.dumps(result, indent=1))
         print(json.dumps(result), flush=True)
         return 0
@@ -364,7 +370,8 @@ def main(argv=None) -> int:
                    str(args.batch), "--steps", str(args.steps)] + (["--tiny"] if args.tiny else []) \
             + (["--remat"] if args.remat else []) + (["--flops-only"] if args.flops_only else []) \
             + ["--devices", str(args.devices), "--fsdp", str(args.fsdp)] \
-            + (["--profile", args.profile] if args.profile else [])
+            + (["--profile", args.profile] if args.profile else []) \
+            + (["--sequence-multiple", str(args.sequence_multiple)] if args.sequence_multiple else [])
         started = time.time()
         try:
             proc = subprocess.run(command, capture_output=True, text=True, timeout=args.timeout, env=dict(os.environ))

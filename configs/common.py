@@ -54,6 +54,7 @@ def semanticvla() -> ml_collections.ConfigDict:
         similarity_noise_std=0.1,
         dtype="bfloat16",
         attention_impl="auto",  # cuDNN flash attention on a GPU (bf16), XLA's choice on CPU / fp32
+        sequence_multiple=None,  # token sequences padded once to a multiple of this; None: 8 with cuDNN, else 1
         remat=False,
         remat_policy="nothing_saveable",  # jax.checkpoint_policies name, used when remat=True
         lora=dict(rank=64, alpha=128.0, targets=LORA_TARGETS),

@@ -126,3 +126,39 @@ def test_configs_default_to_auto_and_reject_an_unknown_attention_impl():
     config = load_config(config_path("semanticvla"), ["--config.model.attention_impl=flash"])
     with pytest.raises(ValueError, match="attention_impl='flash' is not one of"):
         SemanticVLAConfig.from_dict(config.model)
+
+
+def test_kv_length_excludes_padding_keys_on_every_path(monkeypatch):
+    # a sequence padded once for a whole tower: keys from kv_length on are never attended to
+    rng = np.random.default_rng(3)
+    q = jnp.asarray(rng.normal(size=(2, 8, 4, 8)), jnp.float32)
+    k = jnp.asarray(rng.normal(size=(2, 8, 2, 8)), jnp.float32)
+    v = jnp.asarray(rng.normal(size=(2, 8, 2, 8)), jnp.float32)
+    keep = np.arange(8) < 5
+    expected = _reference(*map(np.asarray, (q, k, v)), keep[None, None, None, :])
+    np.testing.assert_allclose(np.asarray(attention.dot_product_attention(q, k, v, kv_length=5)), expected,
+                               rtol=1e-5, atol=1e-5)
+    causal = np.tril(np.ones((8, 8), bool))[None, None]
+    np.testing.assert_allclose(
+        np.asarray(attention.dot_product_attention(q, k, v, jnp.asarray(causal), kv_length=5)),
+        _reference(*map(np.asarray, (q, k, v)), causal & keep), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="kv_length 9 is outside 1..8"):
+        attention.dot_product_attention(q, k, v, kv_length=9)
+
+    real, seen = jax.nn.dot_product_attention, {}
+
+    def xla_instead(query, key, value, bias=None, mask=None, key_value_seq_lengths=None, implementation=None):
+        assert implementation == "cudnn" and mask is None
+        seen.update(bias=bias, kv_lengths=key_value_seq_lengths)
+        return real(query, key, value, bias=bias, key_value_seq_lengths=key_value_seq_lengths, implementation="xla")
+
+    monkeypatch.setattr(jax.nn, "dot_product_attention", xla_instead)
+    # no mask: cuDNN's own key-length padding mask, no bias tensor
+    out = attention.dot_product_attention(q, k, v, None, "cudnn", kv_length=5)
+    assert seen["bias"] is None and np.asarray(seen["kv_lengths"]).tolist() == [5, 5]
+    np.testing.assert_allclose(np.asarray(out), expected, rtol=1e-5, atol=1e-5)
+    # with a mask: the padding keys are folded into the bias
+    out = attention.dot_product_attention(q, k, v, jnp.asarray(causal), "cudnn", kv_length=5)
+    assert seen["kv_lengths"] is None and np.all(np.asarray(seen["bias"])[..., 5:] < -1e30)
+    np.testing.assert_allclose(np.asarray(out), _reference(*map(np.asarray, (q, k, v)), causal & keep),
+                               rtol=1e-5, atol=1e-5)

@@ -134,3 +134,30 @@ def test_patch_embed_is_the_strided_convolution():
     np.testing.assert_allclose(out, np.asarray(conv).reshape(2, -1, width), rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="not a multiple of patch_size 7"):
         module.apply({"params": params}, pixels[:, :20])
+
+
+def test_sequences_padded_to_a_multiple_give_the_unpadded_actions_and_gradients(monkeypatch):
+    # sequence_multiple pads each tower's and the LLM's tokens once (cuDNN's default: 8); the padding must
+    # change neither the actions nor any gradient
+    import dataclasses
+
+    from svla_jax.models import SemanticVLA, loss_fn
+
+    _, model_config, _, params, batch = tiny("semanticvla")
+    assert model_config.token_multiple == 1  # auto on CPU: no padding
+    runs = {}
+    for multiple in (1, 8):
+        model = SemanticVLA(dataclasses.replace(model_config, sequence_multiple=multiple))
+        actions = jax.jit(lambda p, b: model.apply({"params": p}, b))(params, batch)
+        grads = jax.jit(jax.grad(lambda p, b: loss_fn(model, p, b, train=False)))(params, batch)
+        runs[multiple] = actions, grads
+    np.testing.assert_allclose(np.asarray(runs[8][0]), np.asarray(runs[1][0]), rtol=1e-5, atol=1e-6)
+    flat = {jax.tree_util.keystr(path): leaf for path, leaf in jax.tree_util.tree_leaves_with_path(runs[1][1])}
+    for path, leaf in jax.tree_util.tree_leaves_with_path(runs[8][1]):
+        np.testing.assert_allclose(np.asarray(leaf), np.asarray(flat[jax.tree_util.keystr(path)]),
+                                   rtol=1e-4, atol=1e-6, err_msg=jax.tree_util.keystr(path))
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    gpu_bf16 = dataclasses.replace(model_config, attention_impl="auto", dtype="bfloat16")
+    assert gpu_bf16.token_multiple == 8 and dataclasses.replace(gpu_bf16, attention_impl="xla").token_multiple == 1
+    with pytest.raises(ValueError, match="sequence_multiple=0 must be a positive int"):
+        dataclasses.replace(model_config, sequence_multiple=0)

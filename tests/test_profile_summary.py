@@ -91,3 +91,29 @@ def test_host_spans_count_outermost_events_once(tmp_path):
     assert s["host_jit_call_ms_per_call"] == pytest.approx(0.2)
     assert s["host_execute_ms_per_call"] == pytest.approx(0.13)
     assert s["host_launch_thunks_ms_per_call"] == pytest.approx(0.06)
+
+
+def test_by_source_attributes_fusion_kernels_to_model_code(tmp_path):
+    # the trace's metadata plane carries the program's HLO; a fusion kernel is named after its instruction
+    hlo_pb2 = pytest.importorskip("tensorflow.compiler.xla.service.hlo_pb2")
+    proto = hlo_pb2.HloProto()
+    computation = proto.hlo_module.computations.add(name="main")
+    for name, op_path in (("loop_add_fusion.3", "jit(step)/transpose(jvp(M))/llm/layers_3/mlp/add_any"),
+                          ("loop_add_fusion.4", "jit(step)/transpose(jvp(M))/llm/layers_17/mlp/add_any"),
+                          ("input_reduce_fusion-1", "jit(step)/jvp(M)/dino/blocks_0/norm1/reduce_sum")):
+        computation.instructions.add(name=name, opcode="fusion").metadata.op_name = op_path
+    space = xplane_pb2.XSpace()
+    meta = space.planes.add(name="/host:metadata")
+    meta.stat_metadata[1].id, meta.stat_metadata[1].name = 1, "Hlo Proto"
+    meta.event_metadata[1].id, meta.event_metadata[1].name = 1, "jit_step(7)"
+    meta.event_metadata[1].stats.add(metadata_id=1, bytes_value=proto.SerializeToString())
+    gpu = space.planes.add(name="/device:GPU:0")
+    _line(gpu, "Stream #1", [("loop_add_fusion_3", 0, 10), ("loop_add_fusion_4", 20, 30),
+                             ("input_reduce_fusion_1", 60, 5), ("nvjet_sm90_tst_128x304", 70, 40)], {})
+    (tmp_path / "s.xplane.pb").write_bytes(space.SerializeToString())
+    [s] = summarise(str(tmp_path), calls=1, by_source=True)
+    groups = {g["source"]: (g["calls_per_call"], g["ms_per_call"]) for g in s["by_source"]}
+    assert groups == {"bwd llm/layers_N/mlp/add_any": (2, 0.04),  # both layers in one group
+                      "dino/blocks_N/norm1/reduce_sum": (1, 0.005),
+                      "[gemm] nvjet_sm90_tst_128x304": (1, 0.04)}
+    assert "by_source" not in summarise(str(tmp_path), calls=1)[0]

@@ -28,7 +28,7 @@ import jax.numpy as jnp
 
 from svla_jax.models import masks
 from svla_jax.models.action_heads import HEAD_KINDS, ActionHead, l1_loss
-from svla_jax.models.attention import IMPLEMENTATIONS
+from svla_jax.models.attention import IMPLEMENTATIONS, resolve_implementation
 from svla_jax.models.dense_fuser import DenseFusion
 from svla_jax.models.id_pruner import IDPruner
 from svla_jax.models.llama import FUSED_PROJECTIONS, Llama, LlamaConfig
@@ -71,6 +71,11 @@ class SemanticVLAConfig:
     similarity_noise_std: float = 0.1
     dtype: str = "float32"
     attention_impl: str | None = None
+    # Each tower's and the LLM's token sequence is padded once, at its end, to a multiple of this (padding
+    # keys masked out, their outputs dropped): otherwise XLA pads odd lengths for cuDNN inside every
+    # attention layer and token counts for its GEMMs at every projection (docs/BENCHMARKS.md, "Aligned
+    # token counts"). None: 8 where attention resolves to cuDNN, else 1 (no padding).
+    sequence_multiple: int | None = None
     remat: bool = False
     remat_policy: str = "nothing_saveable"
     lora: LoRAConfig = NO_LORA
@@ -94,6 +99,10 @@ class SemanticVLAConfig:
         if self.attention_impl not in IMPLEMENTATIONS:
             raise ValueError(f"attention_impl={self.attention_impl!r} is not one of {IMPLEMENTATIONS} ('auto': "
                              "cuDNN flash attention on a GPU in bf16/fp16, XLA's choice otherwise)")
+        if self.sequence_multiple is not None and (not isinstance(self.sequence_multiple, int)
+                                                   or self.sequence_multiple < 1):
+            raise ValueError(f"sequence_multiple={self.sequence_multiple!r} must be a positive int (1: no "
+                             "padding) or None (8 with cuDNN attention, else 1)")
         if self.dtype not in DTYPES:
             raise ValueError(f"dtype={self.dtype!r} is not one of {tuple(DTYPES)}")
         if self.pruned and self.dino.num_patches % self.sparsification_ratio:
@@ -119,6 +128,13 @@ class SemanticVLAConfig:
     # ---- derived sizes -------------------------------------------------------------------------
     def pruner(self, tower: str) -> str:
         return getattr(self, f"{tower}_pruner")
+
+    @property
+    def token_multiple(self) -> int:
+        """sequence_multiple resolved: what token sequences are padded to a multiple of."""
+        if self.sequence_multiple is not None:
+            return self.sequence_multiple
+        return 8 if resolve_implementation(self.attention_impl, self.compute_dtype) == "cudnn" else 1
 
     def tower(self, tower: str) -> ViTConfig:
         return getattr(self, tower)
@@ -228,43 +244,51 @@ class SemanticVLA(nn.Module):
         self.action_head = ActionHead(c.action_head, c.action_dim, c.llm.width, c.head_blocks, dtype)
 
     # ---- vision --------------------------------------------------------------------------------
-    def _run_blocks(self, tower: str, tokens, start: int, stop: int, film_cond):
-        """Blocks [start, stop) of a tower; FiLM from the instruction where its pruner is 'sa'."""
+    def _run_blocks(self, tower: str, tokens, start: int, stop: int, film_cond, kv_length: int | None = None):
+        """Blocks [start, stop) of a tower; FiLM from the instruction where its pruner is 'sa'; tokens from
+        kv_length on are padding."""
         pruner = getattr(self, f"{tower}_pruner", None)
         blocks = getattr(self, tower).blocks
         for i in range(start, stop):
             film = pruner.film_params(i, film_cond) if isinstance(pruner, SAPruner) else None
-            tokens = blocks[i](tokens, film=film)
+            tokens = blocks[i](tokens, film=film, kv_length=kv_length)
         return tokens
 
     def encode_images(self, images, film_cond, text, text_mask, train: bool):
         """images [B', H, W, 3] (views folded into the batch) -> visual LLM tokens [B', tokens_per_view, D]
         and a dict of intermediate selections (for visualisation)."""
         c = self.config
-        tokens, prefix = {}, {}
+        tokens, prefix, real = {}, {}, {}
         for tower in TOWERS:
             tokens[tower] = getattr(self, tower).embed(images)
             prefix[tower] = c.tower(tower).num_prefix_tokens
             if c.pruner(tower) == "sa":
                 tokens[tower] = getattr(self, f"{tower}_pruner").append(tokens[tower])
+            real[tower] = tokens[tower].shape[1]
+            tokens[tower] = pad_to_multiple(tokens[tower], c.token_multiple)
+        # the real token count where the towers' sequences carry padding at their end, else None
+        kv_length = {t: real[t] if tokens[t].shape[1] > real[t] else None for t in TOWERS}
         num_patches = c.dino.num_patches
         patches = lambda tower: slice(prefix[tower], prefix[tower] + num_patches)
 
         done = {t: 0 for t in TOWERS}
         for fusion, pair in zip(self.dense_fuser, c.dense_fuser_pairs):
             for tower, block in zip(TOWERS, pair):
-                tokens[tower] = self._run_blocks(tower, tokens[tower], done[tower], block + 1, film_cond)
+                tokens[tower] = self._run_blocks(tower, tokens[tower], done[tower], block + 1, film_cond,
+                                                 kv_length[tower])
                 done[tower] = block + 1
             dino_p, siglip_p = fusion(tokens["dino"][:, patches("dino")], tokens["siglip"][:, patches("siglip")])
             tokens["dino"] = tokens["dino"].at[:, patches("dino")].set(dino_p)
             tokens["siglip"] = tokens["siglip"].at[:, patches("siglip")].set(siglip_p)
         for tower in TOWERS:
             stop = c.feature_block(tower) + 1
-            tokens[tower] = self._run_blocks(tower, tokens[tower], done[tower], stop, film_cond)
+            tokens[tower] = self._run_blocks(tower, tokens[tower], done[tower], stop, film_cond, kv_length[tower])
             if self.is_initializing():  # create the unused blocks and head so the tree matches checkpoints
-                rest = self._run_blocks(tower, tokens[tower], stop, c.tower(tower).depth, film_cond)
+                rest = self._run_blocks(tower, tokens[tower], stop, c.tower(tower).depth, film_cond,
+                                        kv_length[tower])
                 if c.tower(tower).map_head:
                     getattr(self, tower).pool(getattr(self, tower).norm(rest[:, :prefix[tower] + num_patches]))
+            tokens[tower] = tokens[tower][:, :real[tower]]
 
         kept, vl_tokens, aux = {}, [], {}
         for tower in TOWERS:
@@ -327,6 +351,8 @@ class SemanticVLA(nn.Module):
         start = c.action_start(prompt_len)
         valid = jnp.concatenate([jnp.ones((batch_size, start - prompt_len), bool), prompt_mask,
                                  jnp.ones((batch_size, c.num_action_tokens + 1), bool)], axis=1)
+        sequence = pad_to_multiple(sequence, c.token_multiple)  # padding: invalid, so attended by none
+        valid = jnp.pad(valid, ((0, 0), (0, sequence.shape[1] - valid.shape[1])))
         mask = masks.attention_mask(valid, c.attention, block_start=start)
         hidden = self.llm(sequence, mask, masks.positions_from_valid(valid))
 
@@ -334,6 +360,12 @@ class SemanticVLA(nn.Module):
         step_tokens = action_hidden.reshape(batch_size, c.action_chunk, c.tokens_per_step * c.llm.width)
         actions = self.action_head(step_tokens)
         return (actions, aux) if return_aux else actions
+
+
+def pad_to_multiple(tokens: jax.Array, multiple: int) -> jax.Array:
+    """[B, T, D] -> [B, T', D]: zeros appended along T up to the next multiple of `multiple`."""
+    extra = -tokens.shape[1] % multiple
+    return jnp.pad(tokens, ((0, 0), (0, extra), (0, 0))) if extra else tokens
 
 
 def loss_fn(model: SemanticVLA, params, batch, train: bool = True, rngs=None) -> jax.Array:

@@ -113,12 +113,13 @@ class Attention(nn.Module):
     attention_impl: str | None = None
 
     @nn.compact
-    def __call__(self, x: jax.Array, mask: jax.Array | None = None) -> jax.Array:
-        """x [B, T, D], mask bool [B, 1, T, T] or None -> [B, T, D]."""
+    def __call__(self, x: jax.Array, mask: jax.Array | None = None, kv_length: int | None = None) -> jax.Array:
+        """x [B, T, D], mask bool [B, 1, T, T] or None -> [B, T, D]; tokens from kv_length on are padding."""
         batch, length, width = x.shape
         qkv = Dense(3 * width, lora=self.lora, dtype=self.dtype, name="qkv")(x)
         qkv = qkv.reshape(batch, length, 3, self.num_heads, width // self.num_heads)
-        out = dot_product_attention(qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2], mask, self.attention_impl)
+        out = dot_product_attention(qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2], mask, self.attention_impl,
+                                    kv_length)
         return Dense(width, lora=self.lora, dtype=self.dtype, name="proj")(out.reshape(batch, length, width))
 
 
@@ -140,12 +141,13 @@ class TransformerBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array, film: tuple[jax.Array, jax.Array] | None = None,
-                 mask: jax.Array | None = None) -> jax.Array:
+                 mask: jax.Array | None = None, kv_length: int | None = None) -> jax.Array:
+        """x [B, T, D] -> [B, T, D]; tokens from kv_length on are padding (attended by none)."""
         width = x.shape[-1]
         norm = lambda name: nn.LayerNorm(epsilon=self.norm_eps, dtype=self.dtype, name=name)
         scale = (lambda name: LayerScale(name=name)) if self.layer_scale else (lambda name: (lambda y: y))
         attn = Attention(self.num_heads, self.lora, self.dtype, self.attention_impl, name="attn")
-        x = x + scale("ls1")(attn(norm("norm1")(x), mask))
+        x = x + scale("ls1")(attn(norm("norm1")(x), mask, kv_length))
         if film is not None:
             x = apply_film(x, *film)
         mlp = Mlp(self.mlp_dim, width, self.gelu_approximate, self.lora, self.dtype, name="mlp")
