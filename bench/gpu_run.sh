@@ -60,7 +60,9 @@ case "$part" in
     # mode: about 60-80 s per layout); PROBE_PACK=both also measures each layout with its vectors packed
     # (deploy.pack_vectors: 540 weight arrays instead of 1,395)
     for mode in ${PROBE_MODES:-default off}; do
+      # (mode cublas: command buffers on, XLA's Triton GEMMs off, so every matmul goes to cuBLAS)
       flags=""; [ "$mode" = off ] && flags="--xla_gpu_enable_command_buffer="
+      [ "$mode" = cublas ] && flags="--xla_gpu_enable_triton_gemm=false"
       # each mode: the LLM's separate q/k/v, gate/up weights, then the fused layout (llama.fuse_projections)
       XLA_FLAGS="$flags" timeout 200 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn \
         --batches 1 --runs 50 --projections "${PROBE_PROJECTIONS:-separate,fused}" --pack-vectors "${PROBE_PACK:-no}" \
@@ -119,8 +121,11 @@ case "$part" in
     export MUJOCO_GL=egl
     # SIM_WORLDS / SIM_SOLVERS / SIM_TIMEOUT fit it to the device time left (the first pairs measure first)
     timeout "${SIM_TIMEOUT:-560}" python -m bench.sim_speed --scene-dir "$SCENE" --worlds "${SIM_WORLDS:-2048,512,64}" \
-      --image-size 128 --steps 10 --substep split --solver "${SIM_SOLVERS:-default,fast}" --physics-only --out "$OUT/sim_speed.json" > "$OUT/sim_speed.log" 2>&1
+      --image-size 128 --steps 10 --substep split --solver "${SIM_SOLVERS:-default,fast}" --physics-only \
+      ${SIM_PROFILE:+--profile /root/prof_sim} --out "$OUT/sim_speed.json" > "$OUT/sim_speed.log" 2>&1
     echo "sim_speed exit $?" >> "$OUT/status.txt"
+    # SIM_PROFILE=1: a trace of the first measurement's rollout (python -m bench.profile_summary DIR --calls 1)
+    [ -n "${SIM_PROFILE:-}" ] && flat_trace /root/prof_sim "$OUT/sim.xplane.pb"
     ;;
   *) echo "usage: bash bench/gpu_run.sh {latency|latency-probe|train|sim-warm|sim}" >&2; exit 2 ;;
 esac

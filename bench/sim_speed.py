@@ -41,7 +41,9 @@ from bench.solver_sweep import add_solver_args, solver_grid
 
 
 def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, substep: str = "split",
-            solver: dict | None = None) -> dict:
+            solver: dict | None = None, profile: str | None = None) -> dict:
+    """One timed rollout (after a compiling one); profile: a directory for a jax.profiler trace of a
+    third rollout (warp's kernels show by name: python -m bench.profile_summary DIR --calls 1)."""
     import jax
     import jax.numpy as jnp
 
@@ -69,6 +71,9 @@ def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, s
     t0 = time.perf_counter()
     final, (contacts, constraints, checksums, niter) = jax.block_until_ready(rollout(states, actions))
     seconds = time.perf_counter() - t0
+    if profile:
+        with jax.profiler.trace(profile):
+            jax.block_until_ready(rollout(states, actions))
     return {"worlds": num_worlds, "render": render, "substep": env.substep_mode, "solver": env.solver,
             "solver_niter_max": int(niter.max()), "solver_niter_mean": float(niter.mean()),
             "solver_niter_at_cap": float((niter >= env.solver["iterations"]).mean()),
@@ -95,6 +100,7 @@ def main() -> None:
     p.add_argument("--no-render", action="store_true", help="measure only without rendering")
     p.add_argument("--substep", default="split", help="split, forward_step, or a comma list of them")
     add_solver_args(p)
+    p.add_argument("--profile", help="a jax.profiler trace of the first measurement's rollout under DIR")
     p.add_argument("--out", default="sim_speed.json")
     args = p.parse_args()
 
@@ -113,7 +119,8 @@ def main() -> None:
     for worlds, render, mode, solver in plan:
         t0 = time.perf_counter()
         try:
-            r = measure(scene, worlds, args.image_size, args.steps, render, mode, solver)
+            r = measure(scene, worlds, args.image_size, args.steps, render, mode, solver,
+                        args.profile if not results else None)
         except Exception as e:  # record and go on: a larger batch may not fit
             r = {"worlds": worlds, "render": render, "substep": mode, "solver_kwargs": solver,
                  "error": f"{type(e).__name__}: {e}"[:2000]}
