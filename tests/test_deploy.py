@@ -17,7 +17,10 @@ def test_pack_vectors_round_trip_and_counts():
             "scale": jnp.asarray(2.5), "ids": jnp.arange(4, dtype=jnp.int32), "h": jnp.ones(5, jnp.bfloat16)}
     packed, unpack = pack_vectors(tree)
     assert len(packed["matrices"]) == 1
-    assert {k: v.shape for k, v in packed["vectors"].items()} == {"float32": (4,), "int32": (4,), "bfloat16": (5,)}
+    # every vector padded to whole 128-byte slots, so each starts aligned (cuBLASLt bias epilogues)
+    assert {k: v.shape for k, v in packed["vectors"].items()} == {"float32": (64,), "int32": (32,), "bfloat16": (64,)}
+    lowered = jax.jit(unpack).lower(packed).as_text()
+    assert "[32:33]" in lowered and "[0:3]" in lowered  # 'scale' starts at the second 128-byte slot
     rebuilt = jax.jit(unpack)(packed)
     assert jax.tree.structure(rebuilt) == jax.tree.structure(tree)
     for ours, original in zip(jax.tree.leaves(rebuilt), jax.tree.leaves(tree)):

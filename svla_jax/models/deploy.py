@@ -59,6 +59,9 @@ def to_inference(model_config: SemanticVLAConfig, params: Any, fuse: bool = True
     return inference_config(model_config, fuse), params
 
 
+VECTOR_ALIGN_BYTES = 128  # the offset of every vector in pack_vectors' flat arrays is a multiple of this
+
+
 def pack_vectors(params: Any) -> tuple[dict, Callable[[dict], Any]]:
     """params -> (packed, unpack). packed = {"matrices": [the >= 2-D leaves], "vectors": {dtype name: flat
     [n]}}; unpack(packed) rebuilds a tree equal to params (static slices: call it inside the jitted
@@ -67,11 +70,14 @@ def pack_vectors(params: Any) -> tuple[dict, Callable[[dict], Any]]:
     slots, matrices, vectors, sizes = [], [], {}, {}
     for leaf in leaves:
         if jnp.ndim(leaf) <= 1:
-            name = jnp.dtype(leaf.dtype).name
-            offset = sizes.get(name, 0)
-            slots.append((name, offset, tuple(jnp.shape(leaf))))
-            vectors.setdefault(name, []).append(leaf)
-            sizes[name] = offset + math.prod(jnp.shape(leaf))
+            dtype = jnp.dtype(leaf.dtype)
+            offset, size = sizes.get(dtype.name, 0), math.prod(jnp.shape(leaf))
+            slots.append((dtype.name, offset, tuple(jnp.shape(leaf))))
+            # each vector starts VECTOR_ALIGN_BYTES-aligned: a slice that cuBLASLt reads as a GEMM's bias
+            # epilogue must be ("the requested functionality is not supported" otherwise, H200)
+            padding = -size % max(VECTOR_ALIGN_BYTES // dtype.itemsize, 1)
+            vectors.setdefault(dtype.name, []).append(jnp.pad(jnp.ravel(leaf), (0, padding)) if padding else leaf)
+            sizes[dtype.name] = offset + size + padding
         else:
             slots.append(len(matrices))
             matrices.append(leaf)

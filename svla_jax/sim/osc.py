@@ -10,6 +10,8 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
+from svla_jax.sim.symmetric_pinv import symmetric_pinv
+
 NULLSPACE_KP = 10.0  # control_utils.nullspace_torques' default joint_kp, which OSC uses
 
 
@@ -81,10 +83,14 @@ def torques(p: OSCParams, goal_pos, goal_ori, ee_pos, ee_mat, ee_vel, ee_angvel,
     torque = orientation_error(goal_ori, ee_mat) * p.kp[3:] - ee_angvel * p.kd[3:]
     jac = jnp.concatenate([jac_pos, jac_ori], 0)  # (6, n)
     mass_inv = jnp.linalg.inv(mass)
-    lambda_full = jnp.linalg.pinv(jac @ mass_inv @ jac.T)
+    # robosuite's np.linalg.pinv of the task-space inertia and of its position / orientation blocks
+    # (jac_pos M^-1 jac_pos^T is the top-left block of jac M^-1 jac^T); symmetric_pinv equals
+    # jnp.linalg.pinv here without a cuSOLVER SVD per call
+    lambda_inv = jac @ mass_inv @ jac.T
+    lambda_full = symmetric_pinv(lambda_inv)
     if p.uncouple_pos_ori:
-        lambda_pos = jnp.linalg.pinv(jac_pos @ mass_inv @ jac_pos.T)
-        lambda_ori = jnp.linalg.pinv(jac_ori @ mass_inv @ jac_ori.T)
+        lambda_pos = symmetric_pinv(lambda_inv[:3, :3])
+        lambda_ori = symmetric_pinv(lambda_inv[3:, 3:])
         wrench = jnp.concatenate([lambda_pos @ force, lambda_ori @ torque])
     else:
         wrench = lambda_full @ jnp.concatenate([force, torque])
