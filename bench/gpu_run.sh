@@ -66,12 +66,14 @@ case "$part" in
       # each mode: the LLM's separate q/k/v, gate/up weights, then the fused layout (llama.fuse_projections)
       XLA_FLAGS="$flags" timeout 200 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn \
         --batches 1 --runs 50 --projections "${PROBE_PROJECTIONS:-separate,fused}" --pack-vectors "${PROBE_PACK:-no}" \
-        --profile "/root/prof_$mode" \
+        ${PROBE_CACHE:+--cache-instruction} --profile "/root/prof_$mode" \
         --out "$OUT/latency_probe.jsonl" > "$OUT/latency_$mode.log" 2>&1
       echo "latency-probe $mode exit $?" >> "$OUT/status.txt"
       flat_trace "/root/prof_$mode/semanticvla_b1" "$OUT/semanticvla_b1_cmdbuf_$mode.xplane.pb"
       flat_trace "/root/prof_$mode/semanticvla_b1_fused" "$OUT/semanticvla_b1_fused_cmdbuf_$mode.xplane.pb"
       flat_trace "/root/prof_$mode/semanticvla_b1_fused_packed" "$OUT/semanticvla_b1_fused_packed_cmdbuf_$mode.xplane.pb"
+      # (PROBE_CACHE=1: the instruction encoded once, outside the timed call; one more profile per layout)
+      flat_trace "/root/prof_$mode/semanticvla_b1_fused_packed_cached" "$OUT/semanticvla_b1_fused_packed_cached_$mode.xplane.pb"
     done
     # weight-only int8 (half the weight bytes; its action error against bf16 is in the JSON line)
     if [ "${PROBE_INT8:-1}" = 1 ]; then

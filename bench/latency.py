@@ -65,8 +65,10 @@ def random_bf16_params(model, model_config, prompt_len: int, text_len: int):
 
 def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attention_impl: str | None, out,
               int8: bool = False, profile: str | None = None, layouts: tuple[str, ...] = ("separate",),
-              packings: tuple[bool, ...] = (False,)):
-    """layouts: "separate" (q/k/v, gate/up as in the checkpoint) and/or "fused" (llama.fuse_projections),
+              packings: tuple[bool, ...] = (False,), cache_instruction: bool = False):
+    """cache_instruction: time the per-step call with the instruction encoded beforehand
+    (SemanticVLA.encode_instruction: the text tower and FiLM layers, once per episode), not in the call.
+    layouts: "separate" (q/k/v, gate/up as in the checkpoint) and/or "fused" (llama.fuse_projections),
     measured back to back on the same weights; packings: each layout with its weight arrays as they are
     (False) and/or with the 0-/1-D ones packed into one array per dtype (True: deploy.pack_vectors)."""
     import jax
@@ -102,15 +104,17 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
             error = jnp.abs(apply(run_params, check) - apply(params, check))
             action_error = dict(mean=float(error.mean()), max=float(error.max()))
         for packed in packings:
-            if packed:
-                call_params, unpack = pack_vectors(run_params)
-                forward = jax.jit(lambda p, b, unpack=unpack: model.apply({"params": unpack(p)}, b))
-            else:
-                call_params = run_params
-                forward = jax.jit(lambda p, b: model.apply({"params": p}, b))
-            label = layout + ("+packed" if packed else "")
+            call_params, unpack = pack_vectors(run_params) if packed else (run_params, lambda p: p)
+            # batch['instruction'], where present, is the cached encode_instruction output
+            forward = jax.jit(lambda p, b, unpack=unpack: model.apply({"params": unpack(p)}, b,
+                                                                       instruction=b.get("instruction")))
+            encode = jax.jit(lambda p, b, unpack=unpack: model.apply({"params": unpack(p)}, b,
+                                                                      method=SemanticVLA.encode_instruction))
+            label = layout + ("+packed" if packed else "") + ("+cached" if cache_instruction else "")
             for batch_size in batches:
                 batch = example_batch(model_config, batch_size, prompt_len, config.text_len, key=jax.random.PRNGKey(1))
+                if cache_instruction:
+                    batch["instruction"] = jax.block_until_ready(encode(call_params, batch))
                 start = time.time()
                 compiled = forward.lower(call_params, batch).compile()
                 compile_seconds = time.time() - start
@@ -128,6 +132,7 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
                            init_s=round(init_seconds, 1), attention_impl=model_config.attention_impl or "default",
                            sequence_multiple=model_config.token_multiple, weights="int8" if int8 else "bf16", lora="merged", projections=layout,
                            vectors_packed=packed, weight_arrays=len(jax.tree.leaves(call_params)),
+                           instruction_cached=cache_instruction,
                            int8_action_error_vs_bf16=action_error,
                            device=str(jax.devices()[0].device_kind), jax=jax.__version__), out)
             del call_params
@@ -186,6 +191,8 @@ def main(argv=None):
     parser.add_argument("--pack-vectors", default="no", choices=["no", "yes", "both"],
                         help="pack the 0-/1-D weight arrays into one per dtype (deploy.pack_vectors); both: "
                         "each layout without, then with")
+    parser.add_argument("--cache-instruction", action="store_true", help="JAX: encode the instruction once "
+                        "(text tower, FiLM: SemanticVLA.encode_instruction) and time the per-step call without it")
     parser.add_argument("--profile", help="JAX: also write a profiler trace per (config, batch) under this "
                         "directory (summarise it with python -m bench.profile_summary)")
     parser.add_argument("--part", choices=["jax", "torch"], default=None, help=argparse.SUPPRESS)
@@ -199,7 +206,7 @@ def main(argv=None):
     if args.part == "jax":
         for name in names:
             bench_jax(name, batches, args.runs, args.prompt_len, args.attention_impl, args.out, args.int8,
-                      args.profile, layouts, PACKINGS[args.pack_vectors])
+                      args.profile, layouts, PACKINGS[args.pack_vectors], args.cache_instruction)
         return
     if args.part == "torch":
         for name in names:
@@ -212,6 +219,7 @@ def main(argv=None):
     jax_args = ["--attention-impl", args.attention_impl] if args.attention_impl else []
     jax_args += ["--int8"] if args.int8 else []
     jax_args += ["--projections", args.projections, "--pack-vectors", args.pack_vectors]
+    jax_args += ["--cache-instruction"] if args.cache_instruction else []
     jax_args += ["--profile", args.profile] if args.profile else []
     for name in names:
         run = lambda part, extra: subprocess.run([sys.executable, "-m", "bench.latency", "--part", part,

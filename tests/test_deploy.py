@@ -51,3 +51,13 @@ def test_latency_bench_measures_both_packings(tmp_path):
     assert all(line["projections"] == "fused" and line["latency_ms"] > 0 for line in lines)
     assert lines[1]["weight_arrays"] < lines[0]["weight_arrays"]
     assert lines[0]["attention_impl"] == "auto"  # the config's default (XLA's choice on this CPU)
+
+
+def test_latency_bench_times_a_cached_instruction(tmp_path):
+    from bench import latency
+
+    out = tmp_path / "latency.jsonl"
+    latency.bench_jax("semanticvla:tiny", [1], runs=2, prompt_len=8, attention_impl=None, out=str(out),
+                      layouts=("fused",), packings=(True,), cache_instruction=True)
+    [line] = [json.loads(line) for line in out.read_text().splitlines()]
+    assert line["instruction_cached"] and line["vectors_packed"] and line["latency_ms"] > 0

@@ -161,3 +161,21 @@ def test_sequences_padded_to_a_multiple_give_the_unpadded_actions_and_gradients(
     assert gpu_bf16.token_multiple == 8 and dataclasses.replace(gpu_bf16, attention_impl="xla").token_multiple == 1
     with pytest.raises(ValueError, match="sequence_multiple=0 must be a positive int"):
         dataclasses.replace(model_config, sequence_multiple=0)
+
+
+def test_a_cached_instruction_gives_the_same_actions_without_the_text_tower():
+    # a control loop encodes the instruction once per episode and passes it back at every step
+    from svla_jax.models import SemanticVLA
+
+    _, model_config, model, params, batch = tiny("semanticvla")
+    encode = jax.jit(lambda p, b: model.apply({"params": p}, b, method=SemanticVLA.encode_instruction))
+    instruction = encode(params, batch)
+    views = batch["images"].shape[0] * model_config.num_images
+    assert instruction["text"].shape[0] == views and len(instruction["dino_film"]) == model_config.feature_block("dino") + 1
+    reference = jax.jit(lambda p, b: model.apply({"params": p}, b))(params, batch)
+    without_text_tower = {k: v for k, v in params.items() if k != "siglip_text"}  # never read when cached
+    cached = jax.jit(lambda p, b, i: model.apply({"params": p}, b, instruction=i))(without_text_tower, batch, instruction)
+    np.testing.assert_allclose(np.asarray(cached), np.asarray(reference), rtol=1e-6, atol=1e-6)
+    one = jax.tree.map(lambda x: x[:1], instruction)
+    with pytest.raises(ValueError, match="encode the instruction from a batch of the same size"):
+        model.apply({"params": params}, batch, instruction=one)

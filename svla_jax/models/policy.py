@@ -244,20 +244,50 @@ class SemanticVLA(nn.Module):
         self.action_head = ActionHead(c.action_head, c.action_dim, c.llm.width, c.head_blocks, dtype)
 
     # ---- vision --------------------------------------------------------------------------------
-    def _run_blocks(self, tower: str, tokens, start: int, stop: int, film_cond, kv_length: int | None = None):
-        """Blocks [start, stop) of a tower; FiLM from the instruction where its pruner is 'sa'; tokens from
-        kv_length on are padding."""
-        pruner = getattr(self, f"{tower}_pruner", None)
+    def _run_blocks(self, tower: str, tokens, start: int, stop: int, films, kv_length: int | None = None):
+        """Blocks [start, stop) of a tower; films: each block's FiLM (gamma, beta) from encode_instruction
+        (None: no FiLM); tokens from kv_length on are padding."""
         blocks = getattr(self, tower).blocks
         for i in range(start, stop):
-            film = pruner.film_params(i, film_cond) if isinstance(pruner, SAPruner) else None
-            tokens = blocks[i](tokens, film=film, kv_length=kv_length)
+            tokens = blocks[i](tokens, film=films[i] if films is not None else None, kv_length=kv_length)
         return tokens
 
-    def encode_images(self, images, film_cond, text, text_mask, train: bool):
-        """images [B', H, W, 3] (views folded into the batch) -> visual LLM tokens [B', tokens_per_view, D]
-        and a dict of intermediate selections (for visualisation)."""
+    # ---- instruction ---------------------------------------------------------------------------
+    def encode_instruction(self, batch: Mapping[str, jax.Array]) -> dict:
+        """What the policy derives from the instruction alone, constant over an episode, per image
+        (leading axis B * num_images): '<tower>_film', each SA-Pruner block's FiLM (gamma, beta), and
+        'text' / 'text_mask', the ID-Pruners' SigLIP text features. `__call__(batch, instruction=...)`
+        reuses it: at batch 1 the text tower and the FiLM layers are 27 + 24 weight reads per call.
+
+            instruction = model.apply(variables, batch, method=SemanticVLA.encode_instruction)
+        """
         c = self.config
+        instruction = {}
+        if "sa" in (c.dino_pruner, c.siglip_pruner) and c.film:
+            prompt_mask = jnp.asarray(batch["prompt_mask"], bool)
+            prompt_embeds = self.llm.embed(jnp.asarray(batch["prompt_tokens"], jnp.int32))
+            weights = prompt_mask.astype(jnp.float32)[..., None]
+            film_cond = (jnp.sum(prompt_embeds.astype(jnp.float32) * weights, axis=1)
+                         / jnp.maximum(jnp.sum(weights, axis=1), 1.0))
+            film_cond = jnp.repeat(film_cond, c.num_images, axis=0)
+            for tower in TOWERS:
+                if c.pruner(tower) == "sa":  # the blocks that run (all of them at init, to create every layer)
+                    used = c.tower(tower).depth if self.is_initializing() else c.feature_block(tower) + 1
+                    pruner = getattr(self, f"{tower}_pruner")
+                    instruction[f"{tower}_film"] = tuple(pruner.film_params(i, film_cond) for i in range(used))
+        if "id" in (c.dino_pruner, c.siglip_pruner):
+            text_mask = jnp.asarray(batch["text_mask"], bool)
+            text, _ = self.siglip_text(jnp.asarray(batch["text_tokens"], jnp.int32), text_mask)
+            text = jax.lax.stop_gradient(text)  # the text tower is frozen: no backward pass through it
+            instruction["text"] = jnp.repeat(text, c.num_images, axis=0)
+            instruction["text_mask"] = jnp.repeat(text_mask, c.num_images, axis=0)
+        return instruction
+
+    def encode_images(self, images, instruction: Mapping[str, Any], train: bool):
+        """images [B', H, W, 3] (views folded into the batch), instruction (encode_instruction) -> visual LLM
+        tokens [B', tokens_per_view, D] and a dict of intermediate selections (for visualisation)."""
+        c = self.config
+        text, text_mask = instruction.get("text"), instruction.get("text_mask")
         tokens, prefix, real = {}, {}, {}
         for tower in TOWERS:
             tokens[tower] = getattr(self, tower).embed(images)
@@ -274,18 +304,18 @@ class SemanticVLA(nn.Module):
         done = {t: 0 for t in TOWERS}
         for fusion, pair in zip(self.dense_fuser, c.dense_fuser_pairs):
             for tower, block in zip(TOWERS, pair):
-                tokens[tower] = self._run_blocks(tower, tokens[tower], done[tower], block + 1, film_cond,
-                                                 kv_length[tower])
+                tokens[tower] = self._run_blocks(tower, tokens[tower], done[tower], block + 1,
+                                                 instruction.get(f"{tower}_film"), kv_length[tower])
                 done[tower] = block + 1
             dino_p, siglip_p = fusion(tokens["dino"][:, patches("dino")], tokens["siglip"][:, patches("siglip")])
             tokens["dino"] = tokens["dino"].at[:, patches("dino")].set(dino_p)
             tokens["siglip"] = tokens["siglip"].at[:, patches("siglip")].set(siglip_p)
         for tower in TOWERS:
             stop = c.feature_block(tower) + 1
-            tokens[tower] = self._run_blocks(tower, tokens[tower], done[tower], stop, film_cond, kv_length[tower])
+            films = instruction.get(f"{tower}_film")
+            tokens[tower] = self._run_blocks(tower, tokens[tower], done[tower], stop, films, kv_length[tower])
             if self.is_initializing():  # create the unused blocks and head so the tree matches checkpoints
-                rest = self._run_blocks(tower, tokens[tower], stop, c.tower(tower).depth, film_cond,
-                                        kv_length[tower])
+                rest = self._run_blocks(tower, tokens[tower], stop, c.tower(tower).depth, films, kv_length[tower])
                 if c.tower(tower).map_head:
                     getattr(self, tower).pool(getattr(self, tower).norm(rest[:, :prefix[tower] + num_patches]))
             tokens[tower] = tokens[tower][:, :real[tower]]
@@ -307,8 +337,12 @@ class SemanticVLA(nn.Module):
         return jnp.concatenate(vl_tokens + [fused], axis=1), aux
 
     # ---- full forward --------------------------------------------------------------------------
-    def __call__(self, batch: Mapping[str, jax.Array], train: bool = False, return_aux: bool = False):
-        """batch (see module docstring) -> normalised actions [B, K, action_dim] (and aux if asked)."""
+    def __call__(self, batch: Mapping[str, jax.Array], train: bool = False, return_aux: bool = False,
+                 instruction: Mapping[str, Any] | None = None):
+        """batch (see module docstring) -> normalised actions [B, K, action_dim] (and aux if asked).
+
+        instruction: `encode_instruction(batch)` computed earlier for the same instruction (a control loop
+        keeps it for the episode); None computes it here."""
         c = self.config
         images = jnp.asarray(batch["images"])
         if images.ndim != 5 or images.shape[1] != c.num_images:
@@ -317,23 +351,17 @@ class SemanticVLA(nn.Module):
         prompt_tokens = jnp.asarray(batch["prompt_tokens"], jnp.int32)
         prompt_mask = jnp.asarray(batch["prompt_mask"], bool)
         prompt_embeds = self.llm.embed(prompt_tokens)
-
-        film_cond = None
-        if "sa" in (c.dino_pruner, c.siglip_pruner) and c.film:
-            weights = prompt_mask.astype(jnp.float32)[..., None]
-            film_cond = (jnp.sum(prompt_embeds.astype(jnp.float32) * weights, axis=1)
-                         / jnp.maximum(jnp.sum(weights, axis=1), 1.0))
-            film_cond = jnp.repeat(film_cond, c.num_images, axis=0)
-        text = text_mask = None
-        if "id" in (c.dino_pruner, c.siglip_pruner):
-            text_mask = jnp.asarray(batch["text_mask"], bool)
-            text, _ = self.siglip_text(jnp.asarray(batch["text_tokens"], jnp.int32), text_mask)
-            text = jax.lax.stop_gradient(text)  # the text tower is frozen: no backward pass through it
-            text = jnp.repeat(text, c.num_images, axis=0)
-            text_mask = jnp.repeat(text_mask, c.num_images, axis=0)
+        if instruction is None:
+            instruction = self.encode_instruction(batch)
+        wrong = {k: jnp.shape(v)[0] for k, v in jax.tree_util.tree_leaves_with_path(instruction)
+                 if jnp.shape(v)[0] != batch_size * c.num_images}
+        if wrong:
+            raise ValueError(f"the instruction's arrays have leading sizes {sorted(set(wrong.values()))}, the batch "
+                             f"{batch_size} x {c.num_images} images = {batch_size * c.num_images}: encode the "
+                             "instruction from a batch of the same size")
 
         flat_images = images.reshape((batch_size * c.num_images,) + images.shape[2:])
-        visual, aux = self.encode_images(flat_images, film_cond, text, text_mask, train)
+        visual, aux = self.encode_images(flat_images, instruction, train)
         visual = visual.reshape(batch_size, c.num_visual_tokens, c.llm.width)
 
         special = lambda token: self.llm.embed(jnp.full((batch_size, 1), token, jnp.int32))
