@@ -15,7 +15,19 @@ Every array argument of a jitted call costs host time on each call (the full mod
 arrays; at batch 1 the host's part before the first kernel is 3-5 ms). `pack_vectors` concatenates
 the 0-/1-D ones (biases, norm scales, layer scales: 856 of them, 1.8 M values) into one flat array per
 dtype; `unpack` slices them back inside the jitted function, where XLA fuses each slice into its
-consumer. The matrices stay separate arrays, so no GEMM reads a slice.
+consumer. The matrices stay separate arrays, so no GEMM reads a slice. Each vector starts on a
+128-byte boundary, as cuBLASLt requires of a GEMM's bias epilogue.
+
+In a control loop the instruction is fixed for the episode: encode it once and pass it to every step.
+
+    instruction = jax.jit(lambda p, b: model.apply({"params": unpack(p)}, b,
+                                                   method=SemanticVLA.encode_instruction))(packed, batch)
+    actions = jax.jit(lambda p, b, i: model.apply({"params": unpack(p)}, b, instruction=i))(packed, batch, instruction)
+
+At batch 1 on a GPU, XLA's Triton GEMMs were slower than cuBLAS for the LLM's projections
+(`XLA_FLAGS=--xla_gpu_enable_triton_gemm=false`). With the packing, the cached instruction and cuBLAS,
+one H200 ran the full-size call in 11.4 ms, against 17.2 ms without them (docs/BENCHMARKS.md,
+"Packed vectors and cuBLAS GEMMs at batch 1").
 """
 from __future__ import annotations
 
