@@ -103,7 +103,8 @@ def make_act_fn(model, model_config, statistics: Mapping, prompt: Prompt, *, cen
                          f"{model_config.action_dim}; use the statistics of the dataset this policy was trained on")
     size = model_config.dino.image_size
 
-    def act(params, images: jax.Array, proprio: jax.Array) -> jax.Array:
+    def act(params, images: jax.Array, proprio: jax.Array, instruction: Mapping | None = None) -> jax.Array:
+        """instruction: make_instruction_fn's output for these worlds (None: encoded in this call)."""
         worlds, views = images.shape[:2]
         if views != model_config.num_images:
             raise ValueError(f"the env renders {views} cameras, the policy takes {model_config.num_images}")
@@ -112,7 +113,22 @@ def make_act_fn(model, model_config, statistics: Mapping, prompt: Prompt, *, cen
                  "proprio": normalize(proprio, proprio_bounds, xp=jnp),
                  "prompt_tokens": rows(prompt.prompt_tokens), "prompt_mask": rows(prompt.prompt_mask),
                  "text_tokens": rows(prompt.text_tokens), "text_mask": rows(prompt.text_mask)}
-        normalized = model.apply({"params": params}, batch, train=False)
+        normalized = model.apply({"params": params}, batch, train=False, instruction=instruction)
         return to_env_actions(normalized, action_bounds)
 
     return act
+
+
+def make_instruction_fn(model, prompt: Prompt) -> Callable:
+    """(params, worlds) -> the policy's `encode_instruction` output for that many worlds: the text tower
+    and FiLM layers run once, on the one prompt, and the result is tiled, since every world of a task
+    has the same instruction. The rollout calls it before its first query (eval.rollout's `prepare`)."""
+
+    def encode(params, worlds: int) -> dict:
+        one = {key: jnp.asarray(getattr(prompt, key))[None]
+               for key in ("prompt_tokens", "prompt_mask", "text_tokens", "text_mask")}
+        instruction = model.apply({"params": params}, one, method="encode_instruction")
+        # rows are [world0 view0, world0 view1, world1 view0, ...]: the one world's views, tiled
+        return jax.tree.map(lambda x: jnp.tile(x, (worlds,) + (1,) * (x.ndim - 1)), instruction)
+
+    return encode

@@ -45,9 +45,12 @@ class RolloutOutput(NamedTuple):
     bad_action: jax.Array  # bool [W]: the policy produced a non-finite action
 
 
-def make_rollout(env, act: Callable, protocol: Protocol, progress: Callable[[int], None] | None = None) -> Callable:
+def make_rollout(env, act: Callable, protocol: Protocol, progress: Callable[[int], None] | None = None,
+                 prepare: Callable | None = None) -> Callable:
     """jit-compiled (params, init_indices int32 [W]) -> RolloutOutput. `progress(query_index)` is called
-    from the device after each policy query (a host callback; None for none)."""
+    from the device after each policy query (a host callback; None for none). `prepare(params, W)`, if
+    given, runs once before the first query and its result is passed to every `act(params, images,
+    proprio, context)` (policy_io.make_instruction_fn: the instruction, encoded once per rollout)."""
     if protocol.exec_steps < 1:
         raise ValueError(f"exec_steps must be >= 1, got {protocol.exec_steps}")
     if protocol.max_steps < 1:
@@ -62,6 +65,7 @@ def make_rollout(env, act: Callable, protocol: Protocol, progress: Callable[[int
         if worlds != env.num_worlds:
             raise ValueError(f"{worlds} initial states for an env built with num_worlds={env.num_worlds}")
         states = jax.vmap(env.reset)(init_indices)
+        context = prepare(params, worlds) if prepare is not None else None
         states, _ = jax.lax.scan(
             lambda s, _: (step_batch(s, jnp.broadcast_to(wait_action, (worlds, 7))), None), states, None,
             length=protocol.wait_steps)
@@ -70,7 +74,8 @@ def make_rollout(env, act: Callable, protocol: Protocol, progress: Callable[[int
             states, success, success_step, final_frames, framed = carry
             images = env.render(states)  # [W, V, R, R, 3], policy orientation
             proprio = jax.vmap(env.observe)(states)["proprio"]
-            chunk = act(params, images, proprio)  # [W, K, 7]
+            chunk = (act(params, images, proprio) if prepare is None  # [W, K, 7]
+                     else act(params, images, proprio, context))
             # the frame after the chunk in which a world succeeded is its final frame (`framed`: the
             # world had succeeded before the previous chunk, so its frame is already set)
             final_frames = jnp.where(framed[:, None, None, None], final_frames, images[:, 0])

@@ -40,7 +40,7 @@ def evaluate_task(policy, suite: str, task_id: int, trial_ids: Sequence[int], op
     import jax
     import jax.numpy as jnp
 
-    from eval.policy_io import Prompt, make_act_fn
+    from eval.policy_io import Prompt, make_act_fn, make_instruction_fn
     from eval.policy_loading import statistics_for
     from eval.rollout import Protocol, make_rollout
     from svla_jax.data.tokenization import tokenize_instructions, tokenize_prompts
@@ -70,7 +70,7 @@ def evaluate_task(policy, suite: str, task_id: int, trial_ids: Sequence[int], op
     if protocol.exec_steps > policy.model_config.action_chunk:
         raise ValueError(f"--exec-steps {protocol.exec_steps} exceeds the policy's chunk of "
                          f"{policy.model_config.action_chunk} actions")
-    run = make_rollout(env, act, protocol, progress=progress)
+    run = make_rollout(env, act, protocol, progress=progress, prepare=make_instruction_fn(policy.model, prompt))
     indices = jnp.asarray(trial_ids)
     t0 = time.perf_counter()
     compiled = run.lower(policy.params, indices).compile()

@@ -72,6 +72,10 @@ def test_act_fn_is_the_model_on_the_normalised_batch():
     assert got.shape == (worlds, model_config.action_chunk, 7)
     np.testing.assert_allclose(got[..., :6], expected[..., :6], atol=1e-4)
     np.testing.assert_array_equal(got[..., 6], expected[..., 6])
+    # the rollout's cached instruction (encoded once for the prompt, tiled over the worlds): the same chunk
+    instruction = jax.jit(policy_io.make_instruction_fn(model, prompt), static_argnums=1)(params, worlds)
+    cached = np.asarray(jax.jit(act)(params, images, proprio, instruction))
+    np.testing.assert_allclose(cached, got, atol=1e-6)
 
 
 def test_act_fn_rejects_statistics_of_another_action_space():
