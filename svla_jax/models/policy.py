@@ -294,10 +294,8 @@ class SemanticVLA(nn.Module):
             prefix[tower] = c.tower(tower).num_prefix_tokens
             if c.pruner(tower) == "sa":
                 tokens[tower] = getattr(self, f"{tower}_pruner").append(tokens[tower])
-            real[tower] = tokens[tower].shape[1]
+            real[tower] = tokens[tower].shape[1]  # the attention's kv_length: keys after it are padding
             tokens[tower] = pad_to_multiple(tokens[tower], c.token_multiple)
-        # the real token count where the towers' sequences carry padding at their end, else None
-        kv_length = {t: real[t] if tokens[t].shape[1] > real[t] else None for t in TOWERS}
         num_patches = c.dino.num_patches
         patches = lambda tower: slice(prefix[tower], prefix[tower] + num_patches)
 
@@ -305,7 +303,7 @@ class SemanticVLA(nn.Module):
         for fusion, pair in zip(self.dense_fuser, c.dense_fuser_pairs):
             for tower, block in zip(TOWERS, pair):
                 tokens[tower] = self._run_blocks(tower, tokens[tower], done[tower], block + 1,
-                                                 instruction.get(f"{tower}_film"), kv_length[tower])
+                                                 instruction.get(f"{tower}_film"), real[tower])
                 done[tower] = block + 1
             dino_p, siglip_p = fusion(tokens["dino"][:, patches("dino")], tokens["siglip"][:, patches("siglip")])
             tokens["dino"] = tokens["dino"].at[:, patches("dino")].set(dino_p)
@@ -313,9 +311,9 @@ class SemanticVLA(nn.Module):
         for tower in TOWERS:
             stop = c.feature_block(tower) + 1
             films = instruction.get(f"{tower}_film")
-            tokens[tower] = self._run_blocks(tower, tokens[tower], done[tower], stop, films, kv_length[tower])
+            tokens[tower] = self._run_blocks(tower, tokens[tower], done[tower], stop, films, real[tower])
             if self.is_initializing():  # create the unused blocks and head so the tree matches checkpoints
-                rest = self._run_blocks(tower, tokens[tower], stop, c.tower(tower).depth, films, kv_length[tower])
+                rest = self._run_blocks(tower, tokens[tower], stop, c.tower(tower).depth, films, real[tower])
                 if c.tower(tower).map_head:
                     getattr(self, tower).pool(getattr(self, tower).norm(rest[:, :prefix[tower] + num_patches]))
             tokens[tower] = tokens[tower][:, :real[tower]]
@@ -353,10 +351,9 @@ class SemanticVLA(nn.Module):
         prompt_embeds = self.llm.embed(prompt_tokens)
         if instruction is None:
             instruction = self.encode_instruction(batch)
-        wrong = {k: jnp.shape(v)[0] for k, v in jax.tree_util.tree_leaves_with_path(instruction)
-                 if jnp.shape(v)[0] != batch_size * c.num_images}
+        wrong = {jnp.shape(leaf)[0] for leaf in jax.tree.leaves(instruction)} - {batch_size * c.num_images}
         if wrong:
-            raise ValueError(f"the instruction's arrays have leading sizes {sorted(set(wrong.values()))}, the batch "
+            raise ValueError(f"the instruction's arrays have leading sizes {sorted(wrong)}, the batch "
                              f"{batch_size} x {c.num_images} images = {batch_size * c.num_images}: encode the "
                              "instruction from a batch of the same size")
 
