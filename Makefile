@@ -24,8 +24,8 @@ demo: venv
 # Physics (MJX) tests run in their own process with XLA's optimisations on (see tests/conftest.py).
 SIM_TESTS := $(wildcard tests/test_sim_*.py)
 test: venv
-	$(VPY) -m pytest tests $(addprefix --ignore=,$(SIM_TESTS))
-	$(if $(SIM_TESTS),SVLA_XLA_OPTIMIZE=1 $(VPY) -m pytest $(SIM_TESTS))
+	$(VPY) -m pytest tests --durations=15 $(addprefix --ignore=,$(SIM_TESTS))
+	$(if $(SIM_TESTS),SVLA_XLA_OPTIMIZE=1 $(VPY) -m pytest --durations=15 $(SIM_TESTS))
 
 stats: venv
 	for c in semanticvla semanticvla_lite openvla_oft; do $(VPY) -m bench.model_stats --config configs/$$c.py; done

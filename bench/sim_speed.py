@@ -7,7 +7,8 @@ Each measurement: `jit(lax.scan)` over T control steps of `vmap(env.step)` follo
 `env.render` (2 cameras), random actions in [-1, 1]; the first call compiles, the second is timed.
 env-steps/s = worlds * T / seconds. Results are appended to --out (JSON) as each one finishes.
 `--physics-only` adds the same rollout without rendering after the rendered ones; `--no-render`
-measures only that. `--substep split|forward_step` picks Env's physics substep (default split:
+measures only that. `--render-cache on,off` measures the rendered rollouts with and without the
+static background cache of world-fixed cameras (svla_jax/sim/render.py; on by default). `--substep split|forward_step` picks Env's physics substep (default split:
 step1 -> ctrl -> step2; forward_step: ctrl -> mjx.step -> mjx.forward); a comma list, e.g.
 `--substep split,forward_step`, measures each world count in each mode back to back.
 
@@ -41,7 +42,7 @@ from bench.solver_sweep import add_solver_args, solver_grid
 
 
 def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, substep: str = "split",
-            solver: dict | None = None, profile: str | None = None) -> dict:
+            solver: dict | None = None, profile: str | None = None, render_cache: bool = True) -> dict:
     """One timed rollout (after a compiling one); profile: a directory for a jax.profiler trace of a
     third rollout (warp's kernels show by name: python -m bench.profile_summary DIR --calls 1)."""
     import jax
@@ -50,9 +51,9 @@ def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, s
     from svla_jax.sim.env import ACTION_DIM, Env
 
     t0 = time.perf_counter()
-    env = Env(scene, num_worlds=num_worlds, image_size=image_size, substep=substep, **(solver or {}))
-    if render:
-        env.renderer()
+    env = Env(scene, num_worlds=num_worlds, image_size=image_size, substep=substep, render_cache=render_cache,
+              **(solver or {}))
+    cached = env.renderer().cached_cameras if render else ()
     build_s = time.perf_counter() - t0
     states = jax.jit(jax.vmap(env.reset))(jnp.arange(num_worlds) % env.num_init_states)
     actions = jax.random.uniform(jax.random.PRNGKey(0), (steps, num_worlds, ACTION_DIM), minval=-1.0, maxval=1.0)
@@ -77,7 +78,9 @@ def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, s
     return {"worlds": num_worlds, "render": render, "substep": env.substep_mode, "solver": env.solver,
             "solver_niter_max": int(niter.max()), "solver_niter_mean": float(niter.mean()),
             "solver_niter_at_cap": float((niter >= env.solver["iterations"]).mean()),
-            "cameras": list(env.cameras) if render else [], "image_size": image_size if render else None,
+            "cameras": list(env.cameras) if render else [], "render_cache": render_cache if render else None,
+            "static_cached_cameras": list(cached),
+            "image_size": image_size if render else None,
             "steps": steps, "seconds": seconds,
             "env_steps_per_s": num_worlds * steps / seconds, "ms_per_control_step": 1e3 * seconds / steps,
             "first_call_s": compile_s, "build_s": build_s, "device": str(jax.devices()[0]),
@@ -99,6 +102,7 @@ def main() -> None:
     p.add_argument("--physics-only", action="store_true", help="also measure without rendering")
     p.add_argument("--no-render", action="store_true", help="measure only without rendering")
     p.add_argument("--substep", default="split", help="split, forward_step, or a comma list of them")
+    p.add_argument("--render-cache", default="on", help="on, off, or on,off: render.CameraRenderer's cache_static")
     add_solver_args(p)
     p.add_argument("--profile", help="a jax.profiler trace of the first measurement's rollout under DIR")
     p.add_argument("--out", default="sim_speed.json")
@@ -113,16 +117,22 @@ def main() -> None:
     if not set(modes) <= set(SUBSTEP_MODES):
         p.error(f"--substep: each of {args.substep!r} must be one of {SUBSTEP_MODES}")
     solvers = solver_grid(p, args)
-    renders = ([] if args.no_render else [True]) + ([False] if args.physics_only or args.no_render else [])
-    plan = [(int(w), render, mode, solver) for render in renders for w in args.worlds.split(",")
-            for mode in modes for solver in solvers]
-    for worlds, render, mode, solver in plan:
+    caches = args.render_cache.split(",")
+    if not set(caches) <= {"on", "off"}:
+        p.error(f"--render-cache: each of {args.render_cache!r} must be on or off")
+    worlds = [int(w) for w in args.worlds.split(",")]
+    # rendered rollouts (each world count with every cache setting back to back), then physics only
+    plan = [] if args.no_render else [(w, True, c == "on", mode, solver) for w in worlds for c in caches
+                                      for mode in modes for solver in solvers]
+    if args.physics_only or args.no_render:
+        plan += [(w, False, True, mode, solver) for w in worlds for mode in modes for solver in solvers]
+    for num_worlds, render, cache, mode, solver in plan:
         t0 = time.perf_counter()
         try:
-            r = measure(scene, worlds, args.image_size, args.steps, render, mode, solver,
-                        args.profile if not results else None)
+            r = measure(scene, num_worlds, args.image_size, args.steps, render, mode, solver,
+                        args.profile if not results else None, render_cache=cache)
         except Exception as e:  # record and go on: a larger batch may not fit
-            r = {"worlds": worlds, "render": render, "substep": mode, "solver_kwargs": solver,
+            r = {"worlds": num_worlds, "render": render, "render_cache": cache, "substep": mode, "solver_kwargs": solver,
                  "error": f"{type(e).__name__}: {e}"[:2000]}
         r["wall_s"] = time.perf_counter() - t0
         results.append(r)

@@ -36,6 +36,16 @@ def robosuite_obs(env):
     return np.stack(images)  # (2 worlds, 2 cameras, H, W, 3) uint8
 
 
+@pytest.fixture(scope="module")
+def full_trace(env):
+    """jit(render) of a renderer that traces every geom at every call (no static background cache)."""
+    from svla_jax.sim.render import CameraRenderer
+
+    full = CameraRenderer(env.mj_model, env.mx, 2, SIZE, cache_static=False)
+    assert full.cached_cameras == () and full.cache_blocker == "cache_static=False"
+    return jax.jit(full.render)
+
+
 def _mean_abs(a, b):
     return float(np.abs(a.astype(np.float64) - b.astype(np.float64)).mean())
 
@@ -58,7 +68,7 @@ def test_images_match_robosuite_with_protocol_flip(env, robosuite_obs):
             assert err < 0.75 * min(wrong), (world, cam, err, wrong)
 
 
-def test_render_in_scan_follows_the_arm(env):
+def test_render_in_scan_follows_the_arm(env, full_trace):
     """Inside jit(lax.scan) over vmap(step) + render: both worlds open the gripper, world 0 also moves down."""
     states = jax.jit(jax.vmap(env.reset))(jnp.zeros(2, jnp.int32))
     move = jnp.zeros((4, 2, 7)).at[:, 0, 2].set(-1.0).at[:, :, 6].set(-1.0)
@@ -73,6 +83,8 @@ def test_render_in_scan_follows_the_arm(env):
     assert frames.shape == (4, 2, 2, SIZE, SIZE, 3)
     np.testing.assert_array_equal(first[0], first[1])  # same init state, same image
     np.testing.assert_array_equal(np.asarray(env.render(final)), frames[-1])  # scan output = final state's images
+    # the static background cache (env.render's default) gives what a full trace of every geom gives
+    np.testing.assert_array_equal(np.asarray(full_trace(final.data)), frames[-1])
     drop = float(final.data.site_xpos[1, env.robot.eef_site, 2] - final.data.site_xpos[0, env.robot.eef_site, 2])
     assert drop > 0.03  # world 0's hand is 4.4 cm lower after 4 steps
     # the wrist camera goes down with the hand (measured 17/255 mean difference at 32 px); the agentview
@@ -102,3 +114,41 @@ def test_single_world_env_renders_an_unbatched_state(env):
     assert image.shape == (2, SIZE, SIZE, 3)
     batched = np.asarray(env.render(jax.vmap(env.reset)(jnp.zeros(2, jnp.int32))))
     np.testing.assert_array_equal(image, batched[0])
+
+
+def test_static_background_cache_gives_the_full_trace(env, full_trace):
+    """agentview's static geoms traced once + its moving geoms per call = the full trace, bit for bit, at
+    two initial states (after steps that move the arm: test_render_in_scan_follows_the_arm); the wrist
+    camera is traced in full at every call."""
+    assert env.renderer().cached_cameras == ("agentview",) and env.renderer().cache_blocker is None
+    states = jax.jit(jax.vmap(env.reset))(jnp.arange(2))
+    cached = np.asarray(jax.jit(env.render)(states))
+    np.testing.assert_array_equal(cached, np.asarray(full_trace(states.data)))
+    assert _mean_abs(cached[0, 0], cached[1, 0]) > 0.5  # the two initial states place the objects apart
+
+
+def test_static_background_cache_is_skipped_where_it_would_not_be_exact(env):
+    from svla_jax.sim.render import fixed_cameras, static_cache_blocker
+
+    assert static_cache_blocker(env.mj_model, use_shadows=False) is None
+    assert "shadows" in static_cache_blocker(env.mj_model, use_shadows=True)
+    assert fixed_cameras(env.mj_model, ["robot0_eye_in_hand", "agentview"]) == ["agentview"]
+
+
+def test_static_bodies_and_fixed_cameras():
+    import mujoco
+
+    from svla_jax.sim.render import fixed_cameras, static_bodies, static_cache_blocker
+
+    m = mujoco.MjModel.from_xml_string("""<mujoco><worldbody>
+      <camera name="world_cam"/><camera name="tracking" mode="trackcom"/>
+      <body name="table"><geom size=".1"/><body name="leg"><geom size=".1"/></body></body>
+      <body name="arm"><joint type="hinge"/><geom size=".1"/>
+        <body name="hand"><geom size=".1"/><camera name="hand_cam"/></body></body>
+      <body name="target" mocap="true"><geom size=".1" contype="0" conaffinity="0"/></body>
+    </worldbody></mujoco>""")
+    names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in range(m.nbody)]
+    assert dict(zip(names, static_bodies(m).tolist())) == {
+        "world": True, "table": True, "leg": True, "arm": False, "hand": False, "target": False}
+    assert fixed_cameras(m, ["world_cam", "tracking", "hand_cam"]) == ["world_cam"]
+    assert "mocap" in static_cache_blocker(m, use_shadows=False)

@@ -21,6 +21,9 @@ ls_iterations 50, tolerance 1e-8). `Env(..., solver="fast")` or `"safe"` (SOLVER
 overrides `solver_iterations`, `ls_iterations`, `tolerance` apply to a copy of the MjModel before
 `mjx.put_model`; the values in use are in `env.solver`. docs/SIM.md has the fidelity sweep behind
 the preset.
+
+Images: `render(states)` through render.CameraRenderer, whose static background cache for
+world-fixed cameras (`render_cache=True`, the default) gives the same images as a full trace, faster.
 """
 from __future__ import annotations
 
@@ -113,8 +116,10 @@ class Env:
                  constraints_per_world: int = 1024, image_size: int = 256,
                  cameras: tuple = ("agentview", "robot0_eye_in_hand"), protocol_flip: bool = True,
                  substep: str = "split", solver: str = "default", solver_iterations: int | None = None,
-                 ls_iterations: int | None = None, tolerance: float | None = None):
+                 ls_iterations: int | None = None, tolerance: float | None = None,
+                 render_cache: bool = True):
         self.scene = scene
+        self.render_cache = bool(render_cache)  # render.CameraRenderer's cache_static
         self.image_size, self.cameras, self.protocol_flip = int(image_size), tuple(cameras), bool(protocol_flip)
         self._renderer = None  # CameraRenderer, created on first render (builds warp BVHs and textures)
         self.meta = scene.meta
@@ -236,7 +241,7 @@ class Env:
             from svla_jax.sim.render import CameraRenderer
 
             self._renderer = CameraRenderer(self.mj_model, self.mx, self.num_worlds, self.image_size,
-                                            self.cameras, self.protocol_flip)
+                                            self.cameras, self.protocol_flip, cache_static=self.render_cache)
         return self._renderer
 
     def render(self, state: State) -> jnp.ndarray:

@@ -9,13 +9,25 @@ observation with `protocol_flip=False`).
 Scene content follows robosuite's offscreen renderer: geom groups 1 and 2 (visual meshes; the
 group-0 collision geoms are hidden, as robosuite's `vopt.geomgroup[0] = 0` hides them), textures on.
 
+Static background cache (`cache_static=True`, the default): a camera fixed to the world (LIBERO's
+agentview) sees the static part of the scene (floor, walls, table, the robot's pedestal and base: every
+geom whose body is welded to the world) the same way at every step, since without shadows a pixel's
+colour depends only on the one surface its ray hits, the lights and the camera, all fixed. So the
+static geoms are ray-traced once, for one world, with their depth, and each step traces only the moving
+geoms (robot, objects) for fixed cameras, keeping per pixel whichever hit is nearer. That is the
+closest hit over all geoms, as a full trace finds it, so the images are the same (tests/test_sim_render.py
+compares them). Moving cameras (the wrist camera) are traced in full every step. The cache is
+skipped, with a full trace of every camera, where it would not be exact: shadows on, a light that
+moves, mocap bodies, or flex objects.
+
 The warp render context fixes the number of worlds when it is created, so `render` takes the whole
 batch of `mjx.Data` (leading axis = num_worlds) and must not be vmapped; inside a jitted
 `lax.scan`, call it on the batch after `vmap(env.step)`.
 """
 from __future__ import annotations
 
-from typing import Sequence
+import copy
+from typing import NamedTuple, Sequence
 
 import jax
 import jax.numpy as jnp
@@ -24,18 +36,78 @@ from mujoco import mjx
 
 # robosuite's offscreen render context hides group 0 (collision geoms).
 VISUAL_GEOM_GROUPS = (1, 2)
+# geom groups of the cache's render-only model copies (MuJoCo has groups 0-5; the scenes use 0-2)
+_STATIC_GROUP, _MOVING_GROUP, _HIDDEN_GROUP = 3, 4, 5
+
+
+def static_bodies(mj_model) -> np.ndarray:
+    """(nbody,) bool: the body and all its ancestors have no joints and no mocap, so it never moves."""
+    fixed = np.zeros(mj_model.nbody, bool)
+    fixed[0] = True  # the world
+    for body in range(1, mj_model.nbody):  # MuJoCo orders parents before children
+        fixed[body] = (fixed[mj_model.body_parentid[body]] and mj_model.body_jntnum[body] == 0
+                       and mj_model.body_mocapid[body] < 0)
+    return fixed
+
+
+def fixed_cameras(mj_model, cameras: Sequence[str]) -> list[str]:
+    """The named cameras that never move: mode fixed, on a static body."""
+    import mujoco
+
+    fixed = static_bodies(mj_model)
+    out = []
+    for name in cameras:
+        cam = mujoco.mj_name2id(mj_model, mujoco.mjtObj.mjOBJ_CAMERA, name)
+        if mj_model.cam_mode[cam] == mujoco.mjtCamLight.mjCAMLIGHT_FIXED and fixed[mj_model.cam_bodyid[cam]]:
+            out.append(name)
+    return out
+
+
+def static_cache_blocker(mj_model, use_shadows: bool) -> str | None:
+    """Why the static background cache would not be exact for this scene, or None."""
+    import mujoco
+
+    fixed = static_bodies(mj_model)
+    moving_lights = [i for i in range(mj_model.nlight) if not fixed[mj_model.light_bodyid[i]]
+                     or mj_model.light_mode[i] != mujoco.mjtCamLight.mjCAMLIGHT_FIXED]
+    if use_shadows:
+        return "shadows are on (a moving geom can shade the static ones)"
+    if moving_lights:
+        return f"lights {moving_lights} move"
+    if mj_model.nmocap or mj_model.nflex:
+        return "the scene has mocap bodies or flex objects"
+    return None
+
+
+def _regrouped(mj_model, static_geoms: np.ndarray):
+    """A copy of mj_model whose visual geoms sit in _STATIC_GROUP / _MOVING_GROUP, every other geom in
+    _HIDDEN_GROUP. Geom groups only select what is drawn; the render context reads them once."""
+    visual = np.isin(mj_model.geom_group, VISUAL_GEOM_GROUPS)
+    model = copy.copy(mj_model)
+    model.geom_group[:] = np.where(visual, np.where(static_geoms, _STATIC_GROUP, _MOVING_GROUP), _HIDDEN_GROUP)
+    return model
+
+
+class _Pass(NamedTuple):
+    """One render context: which cameras, and where each one's pixels sit in the packed outputs."""
+    context: object  # mjx RenderContext: owns the warp buffers (freed with it), so it is kept alive here
+    pytree: object
+    cameras: tuple
+    rgb_offsets: tuple
+    depth_offsets: tuple
 
 
 class CameraRenderer:
     """RGB images of named cameras for a fixed batch of worlds.
 
     mj_model: the scene's mujoco.MjModel; mx: its mjx.Model (impl='warp');
-    num_worlds: B, the leading axis of every Data given to `render`; image_size: H = W in pixels.
+    num_worlds: B, the leading axis of every Data given to `render`; image_size: H = W in pixels;
+    cache_static: trace the static geoms once for world-fixed cameras (module docstring).
     """
 
     def __init__(self, mj_model, mx, num_worlds: int, image_size: int,
                  cameras: Sequence[str] = ("agentview", "robot0_eye_in_hand"), protocol_flip: bool = True,
-                 use_shadows: bool = False):
+                 use_shadows: bool = False, cache_static: bool = True):
         import mujoco
 
         if int(image_size) < 1:
@@ -50,22 +122,64 @@ class CameraRenderer:
         self.mx = mx
         self.num_worlds, self.image_size = int(num_worlds), int(image_size)
         self.cameras, self.protocol_flip = tuple(cameras), bool(protocol_flip)
-        self.context = mjx.create_render_context(
-            mj_model, nworld=self.num_worlds, cam_res=(self.image_size, self.image_size), render_rgb=True,
-            render_depth=False, render_seg=False, use_textures=True, use_shadows=use_shadows,
-            enabled_geom_groups=list(VISUAL_GEOM_GROUPS), cam_active=list(self.cameras))
-        self._pytree = self.context.pytree()
+        self._use_shadows = bool(use_shadows)
+
+        static_geoms = static_bodies(mj_model)[mj_model.geom_bodyid]
+        visual = np.isin(mj_model.geom_group, VISUAL_GEOM_GROUPS)
+        fixed = fixed_cameras(mj_model, self.cameras) if cache_static else []
+        self.cache_blocker = (static_cache_blocker(mj_model, use_shadows) if cache_static else "cache_static=False")
+        if self.cache_blocker is None and not fixed:
+            self.cache_blocker = f"none of the cameras {list(self.cameras)} is fixed to the world"
+        if self.cache_blocker is None and not (visual & static_geoms).any():
+            self.cache_blocker = "the scene has no static visual geoms"
+        self.cached_cameras = tuple(fixed) if self.cache_blocker is None else ()
+        traced = tuple(c for c in self.cameras if c not in self.cached_cameras)
+
+        self._full = (self._make_pass(mj_model, traced, VISUAL_GEOM_GROUPS, self.num_worlds, depth=False)
+                      if traced else None)
+        self._moving = self._background = None
+        if self.cached_cameras:
+            model = _regrouped(mj_model, static_geoms)
+            self._moving = self._make_pass(model, self.cached_cameras, (_MOVING_GROUP,), self.num_worlds,
+                                           depth=True)
+            background = self._make_pass(model, self.cached_cameras, (_STATIC_GROUP,), 1, depth=True)
+            self._background = self._trace_background(mj_model, background)
+
+    def _make_pass(self, mj_model, cameras, groups, num_worlds: int, depth: bool) -> _Pass:
+        context = mjx.create_render_context(
+            mj_model, nworld=num_worlds, cam_res=(self.image_size, self.image_size), render_rgb=True,
+            render_depth=depth, render_seg=False, use_textures=True, use_shadows=self._use_shadows,
+            enabled_geom_groups=list(groups), cam_active=list(cameras))
+        pytree = context.pytree()
         from mujoco.mjx.warp import render_context
 
-        warp_context = render_context.get(self._pytree)
-        # with cam_active given, the packed buffer holds the active cameras in the order listed
-        self._rgb_offsets = [int(a) for a in warp_context.rgb_adr.numpy()]
+        warp_context = render_context.get(pytree)
+        # with cam_active given, the packed buffers hold the active cameras in the order listed
+        rgb_offsets = [int(a) for a in warp_context.rgb_adr.numpy()]
+        depth_offsets = [int(a) for a in warp_context.depth_adr.numpy()] if depth else []
         resolutions = warp_context.cam_res.numpy()
-        if len(self._rgb_offsets) != len(self.cameras) or not all(
+        if len(rgb_offsets) != len(cameras) or (depth and len(depth_offsets) != len(cameras)) or not all(
                 tuple(int(v) for v in r) == (self.image_size, self.image_size) for r in resolutions):
-            raise RuntimeError(f"MJX render context has offsets {self._rgb_offsets} and resolutions "
-                               f"{resolutions.tolist()} for cameras {self.cameras}; expected one "
+            raise RuntimeError(f"MJX render context has offsets {rgb_offsets} / {depth_offsets} and resolutions "
+                               f"{resolutions.tolist()} for cameras {list(cameras)}; expected one "
                                f"{self.image_size}x{self.image_size} image each")
+        return _Pass(context, pytree, tuple(cameras), tuple(rgb_offsets), tuple(depth_offsets))
+
+    def _trace_background(self, mj_model, background: _Pass) -> dict:
+        """{camera: (packed rgb (H*W,) uint32, depth (H*W,) float32)} of the static geoms, traced once.
+
+        Runs at construction, which may happen while an outer function is being traced (env.render
+        under jit): ensure_compile_time_eval computes it then and there, from constants."""
+        with jax.ensure_compile_time_eval():
+            # MJX-warp's own forward at qpos0: the static geoms, fixed cameras and lights are where they
+            # always are, to the bit (C MuJoCo's float64 poses, rounded, move an edge pixel)
+            data = jax.jit(mjx.forward)(self.mx, mjx.make_data(mj_model, impl="warp"))
+            data = mjx.refit_bvh(self.mx, data, background.pytree)
+            rgb, depth, _ = mjx.render(self.mx, data, background.pytree)
+            rgb, depth = np.asarray(rgb).reshape(-1), np.asarray(depth).reshape(-1)
+        n = self.image_size * self.image_size
+        return {cam: (rgb[r:r + n].copy(), depth[d:d + n].copy())
+                for cam, r, d in zip(background.cameras, background.rgb_offsets, background.depth_offsets)}
 
     def render(self, data: mjx.Data) -> jnp.ndarray:
         """data: batched mjx.Data, leading axis num_worlds, kinematics current (forwarded); with
@@ -76,26 +190,42 @@ class CameraRenderer:
         observations (see module docstring). Jittable.
         """
         batch = data.qpos.shape[:-1]
-        if batch == () and self.num_worlds == 1:
-            data = mjx.refit_bvh(self.mx, data, self._pytree)
-            packed, _, _ = mjx.render(self.mx, data, self._pytree)
-            return self._images(packed.reshape(1, -1))[0]  # (nworld=1, pixels)
-        if batch != (self.num_worlds,):
+        unbatched = batch == () and self.num_worlds == 1
+        if not unbatched and batch != (self.num_worlds,):
             raise ValueError(f"render takes the whole batch: data.qpos has batch shape {batch}, but the render "
                              f"context was created for ({self.num_worlds},) worlds; build the env with "
                              f"num_worlds={batch[0] if batch else 1} (and vmap step, not render)")
-        data = jax.vmap(mjx.refit_bvh, in_axes=(None, 0, None))(self.mx, data, self._pytree)
-        packed, _, _ = jax.vmap(mjx.render, in_axes=(None, 0, None))(self.mx, data, self._pytree)
-        return self._images(packed)
-
-    def _images(self, packed: jnp.ndarray) -> jnp.ndarray:
-        """packed (B, total_pixels) uint32 0xAARRGGBB -> uint8 (B, n_cameras, H, W, 3), flipped."""
         n = self.image_size * self.image_size
-        images = []
-        for offset in self._rgb_offsets:
-            pixels = jax.lax.dynamic_slice_in_dim(packed, offset, n, axis=1)  # (B, H*W)
-            rgb = jnp.stack([(pixels >> 16) & 0xFF, (pixels >> 8) & 0xFF, pixels & 0xFF], axis=-1)
-            images.append(rgb.astype(jnp.uint8).reshape(-1, self.image_size, self.image_size, 3))
-        upright = jnp.stack(images, axis=1)  # (B, C, H, W, 3), top row first
+        pixels = {}  # camera -> packed rgb (B, H*W) uint32
+        if self._full is not None:
+            rgb, _ = self._trace(self._full, data, unbatched)
+            for cam, offset in zip(self._full.cameras, self._full.rgb_offsets):
+                pixels[cam] = jax.lax.dynamic_slice_in_dim(rgb, offset, n, axis=1)
+        if self._moving is not None:
+            rgb, depth = self._trace(self._moving, data, unbatched)
+            for cam, r, d in zip(self._moving.cameras, self._moving.rgb_offsets, self._moving.depth_offsets):
+                moving_rgb = jax.lax.dynamic_slice_in_dim(rgb, r, n, axis=1)
+                moving_depth = jax.lax.dynamic_slice_in_dim(depth, d, n, axis=1)
+                static_rgb, static_depth = (jnp.asarray(a) for a in self._background[cam])
+                # depth 0 = the ray hit nothing; otherwise the nearer surface is the one a full trace sees
+                moving_wins = (moving_depth > 0) & ((static_depth <= 0) | (moving_depth <= static_depth))
+                pixels[cam] = jnp.where(moving_wins, moving_rgb, static_rgb)
+        images = self._images(jnp.stack([pixels[cam] for cam in self.cameras], axis=1))
+        return images[0] if unbatched else images
+
+    def _trace(self, render_pass: _Pass, data: mjx.Data, unbatched: bool):
+        """(packed rgb (B, total) uint32, depth (B, total) float32) of one context."""
+        if unbatched:
+            data = mjx.refit_bvh(self.mx, data, render_pass.pytree)
+            rgb, depth, _ = mjx.render(self.mx, data, render_pass.pytree)
+            return rgb.reshape(1, -1), depth.reshape(1, -1)
+        data = jax.vmap(mjx.refit_bvh, in_axes=(None, 0, None))(self.mx, data, render_pass.pytree)
+        rgb, depth, _ = jax.vmap(mjx.render, in_axes=(None, 0, None))(self.mx, data, render_pass.pytree)
+        return rgb, depth
+
+    def _images(self, pixels: jnp.ndarray) -> jnp.ndarray:
+        """pixels (B, n_cameras, H*W) uint32 0xAARRGGBB -> uint8 (B, n_cameras, H, W, 3), flipped."""
+        rgb = jnp.stack([(pixels >> 16) & 0xFF, (pixels >> 8) & 0xFF, pixels & 0xFF], axis=-1)
+        upright = rgb.astype(jnp.uint8).reshape(*pixels.shape[:2], self.image_size, self.image_size, 3)
         robosuite_obs = upright[:, :, ::-1]  # OpenGL row order, as robosuite returns camera observations
         return robosuite_obs[:, :, ::-1, ::-1] if self.protocol_flip else robosuite_obs

@@ -1,0 +1,88 @@
+"""Render time of the LIBERO cameras with and without the static background cache, and whether the images agree.
+
+    python -m bench.render_speed --suites spatial,object,goal,10 --worlds 4 --image-size 128 --out render.json
+    python -m bench.render_speed --scene-dir /root/scene/00 --worlds 2048 --image-size 128    # a GPU, one scene
+
+Per scene: `num_worlds` worlds from the packaged initial states, moved by `--steps` control steps of
+random actions (so the arm and the objects are off their initial poses), then `jit(env.render)` of the
+batch with `render.CameraRenderer(cache_static=True)` (agentview's static geoms traced once; the
+default) and with `cache_static=False` (every geom traced at every call). The two are timed in
+alternation, `--rounds` times each, `--repeats` synchronised calls per round; each result records the
+median call time of each, the speed-up, and the number of pixels in which the two images differ
+(0 expected: the cache is exact).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import time
+
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+
+
+def measure(scene, num_worlds: int, image_size: int, steps: int, rounds: int, repeats: int) -> dict:
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from svla_jax.sim.env import ACTION_DIM, Env
+    from svla_jax.sim.render import CameraRenderer
+
+    env = Env(scene, num_worlds=num_worlds, image_size=image_size)
+    states = jax.jit(jax.vmap(env.reset))(jnp.arange(num_worlds) % env.num_init_states)
+    actions = jax.random.uniform(jax.random.PRNGKey(0), (num_worlds, ACTION_DIM), minval=-1.0, maxval=1.0)
+    step = jax.jit(jax.vmap(env.step))
+    for _ in range(steps):
+        states = step(states, actions)
+    renderers = {"cached": env.renderer(),
+                 "full": CameraRenderer(env.mj_model, env.mx, num_worlds, image_size, env.cameras, cache_static=False)}
+    calls = {name: jax.jit(r.render) for name, r in renderers.items()}
+    images = {name: np.asarray(call(states.data)) for name, call in calls.items()}  # compiles
+    times = {name: [] for name in calls}
+    for _ in range(rounds):
+        for name, call in calls.items():
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                jax.block_until_ready(call(states.data))
+                times[name].append(time.perf_counter() - t0)
+    median = {name: float(np.median(t)) for name, t in times.items()}
+    differ = np.any(images["cached"] != images["full"], axis=-1)  # (worlds, cameras, H, W)
+    return {"task": scene.meta["task_name"], "worlds": num_worlds, "image_size": image_size,
+            "cameras": list(env.cameras), "static_cached_cameras": list(renderers["cached"].cached_cameras),
+            "cache_blocker": renderers["cached"].cache_blocker,
+            "ms_cached": 1e3 * median["cached"], "ms_full": 1e3 * median["full"],
+            "speedup": median["full"] / median["cached"], "calls_each": rounds * repeats,
+            "differing_pixels_per_camera": differ.sum(axis=(0, 2, 3)).tolist(),
+            "pixels_per_camera": num_worlds * image_size * image_size,
+            "device": str(jax.devices()[0])}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--scene-dir", help="one scene cache entry (model.mjb or model.mjb.xz, init_states.npy, meta.json)")
+    p.add_argument("--suites", default="spatial", help="comma list of suites (task --task of each)")
+    p.add_argument("--task", type=int, default=0)
+    p.add_argument("--worlds", type=int, default=4)
+    p.add_argument("--image-size", type=int, default=128)
+    p.add_argument("--steps", type=int, default=3, help="random control steps before rendering")
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--out", default="render_speed.json")
+    args = p.parse_args()
+
+    from svla_jax.sim.scene import load_scene, load_scene_dir
+
+    scenes = ([load_scene_dir(os.path.expanduser(args.scene_dir))] if args.scene_dir else
+              [load_scene(suite, args.task) for suite in args.suites.split(",")])
+    results = []
+    for scene in scenes:
+        r = measure(scene, args.worlds, args.image_size, args.steps, args.rounds, args.repeats)
+        results.append(r)
+        pathlib.Path(args.out).write_text(json.dumps({"results": results}, indent=1))
+        print(json.dumps(r), flush=True)
+
+
+if __name__ == "__main__":
+    main()
