@@ -88,6 +88,23 @@ def _regrouped(mj_model, static_geoms: np.ndarray):
     return model
 
 
+def _prebuild_render_kernel(warp_context, mj_model) -> None:
+    """Build the context's render megakernel now, on the caller's thread.
+
+    mujoco_warp otherwise builds it on the first render. That happens inside XLA's FFI callback, on one
+    of XLA's threads, and its ast.parse can fail there on Python 3.11 with "SystemError: AST constructor
+    recursion depth mismatch" (CPython gh-106905; seen in CI). The builder reads only the light count
+    from the model. Other mujoco_warp versions, without this private attribute, are left alone.
+    """
+    if getattr(warp_context, "_megakernel", False) is not None:
+        return
+    from types import SimpleNamespace
+
+    from mujoco.mjx.third_party.mujoco_warp._src import render as warp_render
+
+    warp_context._megakernel = warp_render._build_megakernel(SimpleNamespace(nlight=mj_model.nlight), warp_context)
+
+
 class _Pass(NamedTuple):
     """One render context: which cameras, and where each one's pixels sit in the packed outputs."""
     context: object  # mjx RenderContext: owns the warp buffers (freed with it), so it is kept alive here
@@ -158,6 +175,7 @@ class CameraRenderer:
         rgb_offsets = [int(a) for a in warp_context.rgb_adr.numpy()]
         depth_offsets = [int(a) for a in warp_context.depth_adr.numpy()] if depth else []
         resolutions = warp_context.cam_res.numpy()
+        _prebuild_render_kernel(warp_context, mj_model)
         if len(rgb_offsets) != len(cameras) or (depth and len(depth_offsets) != len(cameras)) or not all(
                 tuple(int(v) for v in r) == (self.image_size, self.image_size) for r in resolutions):
             raise RuntimeError(f"MJX render context has offsets {rgb_offsets} / {depth_offsets} and resolutions "
