@@ -8,7 +8,8 @@ Each measurement: `jit(lax.scan)` over T control steps of `vmap(env.step)` follo
 env-steps/s = worlds * T / seconds. Results are appended to --out (JSON) as each one finishes.
 `--physics-only` adds the same rollout without rendering after the rendered ones; `--no-render`
 measures only that. `--render-cache on,off` measures the rendered rollouts with and without the
-static background cache of world-fixed cameras (svla_jax/sim/render.py; on by default). `--substep split|forward_step` picks Env's physics substep (default split:
+static background cache of world-fixed cameras (svla_jax/sim/render.py; on by default).
+`--substep split|forward_step` picks Env's physics substep (default split:
 step1 -> ctrl -> step2; forward_step: ctrl -> mjx.step -> mjx.forward); a comma list, e.g.
 `--substep split,forward_step`, measures each world count in each mode back to back.
 
