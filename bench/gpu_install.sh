@@ -3,6 +3,15 @@
 # install them into /tmp/site (no registry there), and rebuild the scene cache entry sent in parts.
 set -e
 cd /root/whl
+# or one bundle in parts (.whl/b1..b3, ~48 MB each: three transfers instead of four): an xz tar of the
+# wheels already unpacked (warp-lang without its CPU compiler and examples, which a GPU run never loads)
+# beside the scene entry
+if ls /root/whl/bundle.part.* >/dev/null 2>&1; then
+  mkdir -p /root/bundle /tmp/site /root/scene/00
+  cat /root/whl/bundle.part.* | tar x -C /root/bundle && rm /root/whl/bundle.part.*
+  tar xJf /root/bundle/site.tar.xz -C /tmp/site && cp /root/bundle/scene/* /root/scene/00/
+  exit 0
+fi
 # the scene cache entry, sent in parts beside the wheels (bench/gpu_run.sh reads /root/scene/00)
 if ls /root/whl/scene.mjb.xz.part.* >/dev/null 2>&1; then
   mkdir -p /root/scene/00 && cat /root/whl/scene.mjb.xz.part.* > /root/scene/00/model.mjb.xz && rm /root/whl/scene.mjb.xz.part.*

@@ -12,8 +12,11 @@
 #
 # Prepare on the development machine first (all git-ignored; name them in the call's `carry`):
 #   mkdir -p .gpu_site && cp -r .venv/lib/python3.11/site-packages/{ml_collections,absl} .gpu_site/
-#   for the sim part also the MuJoCo wheels (../shared/gpu/wheels.sh; mujoco.mjx imports trimesh, which
-#   the machine lacks) and a scene cache entry:
+#   for the sim part also the MuJoCo wheels and a scene: `bash bench/gpu_bundle.sh` packs both into
+#   .whl/b1..b3, three transfers (one call each, carry [".whl/bN"]: `mkdir -p /root/whl && cp .whl/bN/*
+#   /root/whl/`; .gpu_site beside b3, then `bash bench/gpu_install.sh && ...` as below). Or, in four
+#   transfers, the wheels (../shared/gpu/wheels.sh; mujoco.mjx imports trimesh, which the machine
+#   lacks) and a scene cache entry:
 #     ../shared/gpu/wheels.sh mujoco==3.17.0 mujoco-mjx==3.17.0 warp-lang==1.18.0 trimesh==5.2.4
 #     cp -r ~/.cache/svla_jax/sim/spatial/00 /tmp/scene && xz /tmp/scene/model.mjb   (256 -> 45 MiB)
 #   Every call carries at most 64 MiB, so the scene's model.mjb.xz travels in four parts beside the
@@ -76,10 +79,21 @@ case "$part" in
       flat_trace "/root/prof_$mode/semanticvla_b1_fused_packed_cached" "$OUT/semanticvla_b1_fused_packed_cached_$mode.xplane.pb"
     done
     # weight-only int8 (half the weight bytes; its action error against bf16 is in the JSON line)
+    # PROBE_INT8_MODES: default (XLA picks cuBLAS or Triton per GEMM; where it picks cuBLAS the int8 weights
+    # are presumably widened to bf16 by a fusion of their own first, the suspected cause of int8's 22.1 ms)
+    # and/or tritonany (every GEMM Triton can take goes to a Triton fusion, which can fuse the int8 -> bf16
+    # convert into the GEMM's operand load); a mode whose flag this XLA rejects is skipped, not fatal
     if [ "${PROBE_INT8:-1}" = 1 ]; then
-      timeout 150 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn --int8 --projections fused \
-        --batches 1,8 --runs 50 --out "$OUT/latency_probe.jsonl" > "$OUT/latency_int8.log" 2>&1
-      echo "latency-probe int8 exit $?" >> "$OUT/status.txt"
+      for mode in ${PROBE_INT8_MODES:-default}; do
+        flags=""; [ "$mode" = tritonany ] && flags="--xla_gpu_triton_gemm_any=true"
+        XLA_FLAGS="$flags" python3 -c 'import jax; jax.devices()' > /dev/null 2>&1 || { echo "int8 $mode: flags rejected" >> "$OUT/status.txt"; continue; }
+        XLA_FLAGS="$flags" timeout 150 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn --int8 \
+          --projections fused --pack-vectors "${PROBE_PACK:-no}" ${PROBE_CACHE:+--cache-instruction} --batches 1,8 --runs 50 \
+          --profile "/root/prof_int8_$mode" --out "$OUT/latency_probe.jsonl" > "$OUT/latency_int8_$mode.log" 2>&1
+        echo "latency-probe int8 $mode exit $?" >> "$OUT/status.txt"
+        f=$(find "/root/prof_int8_$mode" -path '*_b1*' -name '*.xplane.pb' | head -n 1)
+        [ -n "$f" ] && flat_trace "$(dirname "$f")" "$OUT/semanticvla_b1_int8_$mode.xplane.pb"
+      done
     fi
     ;;
   train)  # 0.8: leaves room for a sim-warm process started beside it (on an 80 GB H100 alone: TRAIN_MEM_FRACTION=0.95)

@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# Pack what the GPU machine's sim benchmark needs into three transfers (.whl/b1..b3, ~48 MB each),
+# instead of the four that ../shared/gpu/wheels.sh's folders and the scene's parts take:
+#   bash bench/gpu_bundle.sh [SCENE_DIR]   (default ~/.cache/svla_jax/sim/spatial/00; ~6 min on 2 cores)
+# The wheels are unpacked here and re-compressed as one xz tar (zip's deflate leaves warp.so at 115 MB;
+# warp-lang's CPU compiler warp-clang.so and its examples are dropped: a CUDA run never loads them, and
+# warp only loads warp-clang.so when present). Send each folder with one call, back to back:
+#   carry [".whl/bN"]: mkdir -p /root/whl && cp .whl/bN/* /root/whl/
+# then bash bench/gpu_install.sh (it unpacks into /tmp/site and /root/scene/00).
+set -euo pipefail
+scene=${1:-$HOME/.cache/svla_jax/sim/spatial/00}
+[ -f "$scene/model.mjb" ] || { echo "no $scene/model.mjb: build the scene cache first (python -m svla_jax.sim.build_cache)" >&2; exit 2; }
+../shared/gpu/wheels.sh mujoco==3.17.0 mujoco-mjx==3.17.0 warp-lang==1.18.0 trimesh==5.2.4 > /dev/null
+work=$(mktemp -d)
+trap 'rm -rf "$work"' EXIT
+mkdir -p "$work/site" "$work/bundle/scene"
+cat .whl/c*/warp_lang-*.whl.part.* > "$work/warp_lang.whl"
+(cd "$work/site" && unzip -q ../warp_lang.whl && for w in "$OLDPWD"/.whl/c*/*.whl; do unzip -q -o "$w"; done)
+rm -rf "$work/site/warp/bin/warp-clang.so" "$work/site/warp/examples"
+tar cf - -C "$work/site" . | xz -9 -T0 > "$work/bundle/site.tar.xz"
+cp "$scene/meta.json" "$scene/init_states.npy" "$work/bundle/scene/"
+xz -T0 -c "$scene/model.mjb" > "$work/bundle/scene/model.mjb.xz"
+tar cf "$work/bundle.tar" -C "$work/bundle" .
+rm -rf .whl && mkdir -p .whl/b1 .whl/b2 .whl/b3
+split -n 3 -a 2 "$work/bundle.tar" "$work/bundle.part."
+mv "$work/bundle.part.aa" .whl/b1/ && mv "$work/bundle.part.ab" .whl/b2/ && mv "$work/bundle.part.ac" .whl/b3/
+du -sh .whl/b*
