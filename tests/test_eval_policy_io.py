@@ -65,7 +65,8 @@ def test_act_fn_is_the_model_on_the_normalised_batch():
     manual = {"images": images, "proprio": normalization.normalize(np.asarray(proprio), proprio_bounds),
               **{k: np.repeat(np.asarray(batch[k][:1]), worlds, 0) for k in
                  ("prompt_tokens", "prompt_mask", "text_tokens", "text_mask")}}
-    normalized = np.asarray(model.apply({"params": params}, manual, train=False))
+    # jitted: op by op, every op of the forward compiles on its own, which takes ~3x as long
+    normalized = np.asarray(jax.jit(lambda p, b: model.apply({"params": p}, b, train=False))(params, manual))
     action_bounds = normalization.Bounds.from_statistics(STATS["action"])
     expected = normalization.unnormalize(normalized, action_bounds)
     expected[..., 6] = gripper.open_fraction_to_gripper_command(expected[..., 6])

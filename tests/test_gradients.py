@@ -5,11 +5,11 @@ import jax
 import numpy as np
 import pytest
 
-from svla_jax.models import loss_fn
+from svla_jax.models import init_params, loss_fn
 from svla_jax.models.action_heads import l1_loss
 from svla_jax.trainable import trainable_mask
 
-from model_helpers import CONFIG_FILES, tiny
+from model_helpers import CONFIG_FILES, tiny, tiny_eager, tiny_model
 
 
 def _with_nonzero_lora_b(params):
@@ -24,7 +24,7 @@ def _with_nonzero_lora_b(params):
 
 @pytest.mark.parametrize("name", CONFIG_FILES)
 def test_grad_runs_and_respects_freezing(name):
-    _, model_config, model, params, batch = tiny(name)
+    _, model_config, model, params, batch = tiny_eager(name)
     params = _with_nonzero_lora_b(params)
 
     def loss_and_actions(p, b, key):
@@ -53,14 +53,19 @@ def test_grad_runs_and_respects_freezing(name):
 
 def test_remat_gives_the_same_gradients():
     _, _, model, params, batch = tiny("semanticvla")
-    remat_models = [tiny("semanticvla", **{"model.remat": "true", "model.remat_policy": policy})[2]
+    remat_models = [tiny_model("semanticvla", **{"model.remat": "true", "model.remat_policy": policy})[2]
                     for policy in ("nothing_saveable", "dots_with_no_batch_dims_saveable")]
     assert all(m.config.remat for m in remat_models) and not model.config.remat
+    # the remat models' initialisers, traced (not compiled): they make the same parameters, so share `params`
+    abstract = lambda m: jax.eval_shape(lambda b: init_params(m, jax.random.PRNGKey(0), b), batch)
+    shapes = jax.tree.map(lambda x: (x.shape, x.dtype), params)
+    assert all(jax.tree.map(lambda x: (x.shape, x.dtype), abstract(m)) == shapes for m in remat_models)
     params = _with_nonzero_lora_b(params)
     grad = lambda m: jax.jit(jax.grad(lambda p, b: loss_fn(m, p, b, train=False)))(params, batch)
     reference = jax.tree.leaves(grad(model))
     for remat_model in remat_models:
         for a, b in zip(reference, jax.tree.leaves(grad(remat_model))):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
+    bad = tiny_model("semanticvla", **{"model.remat": "true", "model.remat_policy": "save_everything_please"})[2]
     with pytest.raises(ValueError, match="checkpoint_policies"):
-        tiny("semanticvla", **{"model.remat": "true", "model.remat_policy": "save_everything_please"})
+        abstract(bad)

@@ -5,7 +5,7 @@ import numpy as np
 from svla_jax.models import SemanticVLA
 import dataclasses
 
-from model_helpers import tiny
+from model_helpers import tiny_eager
 
 # Stated tolerance on normalised actions (range about [-1, 1]): bf16 has an 8-bit mantissa (~4e-3
 # relative), accumulated over two ViT towers and the decoder.
@@ -15,7 +15,7 @@ BF16_MAX_ABS_TOL = 1e-1
 
 def test_bf16_close_to_fp32():
     for name in ("semanticvla", "openvla_oft"):
-        _, model_config, model, params, batch = tiny(name)
+        _, model_config, model, params, batch = tiny_eager(name)  # as tests/test_gradients.py has them
         bf16_model = SemanticVLA(dataclasses.replace(model_config, dtype="bfloat16"))
         # no selection noise at eval; top-k choices could still flip on near-ties, so compare on a
         # config-sized batch and bound both the mean and the worst case

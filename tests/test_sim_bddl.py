@@ -1,6 +1,7 @@
 """BDDL goal predicates in JAX against LIBERO's own predicate code on C MuJoCo, same states."""
 import dataclasses
 
+import jax
 import numpy as np
 import pytest
 
@@ -41,5 +42,6 @@ def test_goal_agrees_with_libero(suite, task_id):
         ref.close()
     assert expected == [False, True]  # the edit really flips LIBERO's own check
     env = Env(dataclasses.replace(scene, init_states=states))
-    ours = [bool(np.asarray(env.success(env.reset(i)))) for i in range(len(states))]
+    reset, success = jax.jit(env.reset), jax.jit(env.success)  # two compiles, not one per op
+    ours = [bool(np.asarray(success(reset(i)))) for i in range(len(states))]
     assert ours == expected

@@ -1,17 +1,26 @@
 """python -m eval.main end to end: a tiny trained checkpoint evaluated in MJX LIBERO worlds (CPU)."""
 import json
+import os
+import subprocess
+import sys
 
 import imageio.v3 as iio
 import numpy as np
 import pytest
 
 from eval import main as eval_main
-from svla_jax.config_loader import load_config
 from svla_jax.data.synthetic import synthetic_episodes
 from svla_jax.data.write import write_dataset
-from train import loop
 
-from model_helpers import config_path
+from model_helpers import ROOT, config_path
+
+TRAIN_SCRIPT = """
+import sys
+sys.path.insert(0, {tests!r})
+import conftest  # the compile cache, and without SVLA_XLA_OPTIMIZE the non-physics tests' fast-compile flags
+from train import main
+sys.exit(main.main({argv!r}))
+"""
 
 
 @pytest.fixture(scope="module")
@@ -21,8 +30,15 @@ def run_dir(tmp_path_factory):
                   episodes_per_shard=2)
     overrides = {"data.data_dir": str(root / "data"), "data.datasets": "suite_a", "data.stats_cache_dir":
                  str(root / "cache"), "data.num_workers": 1, "mesh.data": 1, "mesh.fsdp": 1, "train.num_steps": 2}
-    config = load_config(config_path("semanticvla"), [f"{k}={v}" for k, v in overrides.items()])
-    loop.train(config, root / "run", progress=False, report=lambda m: None)
+    argv = ["--config", config_path("semanticvla"), "--workdir", str(root / "run"), "--no_progress"] + \
+        [f"--config.{k}={v}" for k, v in overrides.items()]
+    # Trained in a process of its own without this process's XLA optimisations (tests/conftest.py): only the
+    # checkpoint matters here, and the optimised compiles of the init and the train step cost ~25 s more
+    # (and are compile-cache hits after tests/test_train_loop.py).
+    script = TRAIN_SCRIPT.format(tests=str(ROOT / "tests"), argv=argv)
+    proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, env=dict(os.environ, SVLA_XLA_OPTIMIZE="0"),
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
     return root / "run"
 
 
@@ -31,7 +47,37 @@ ARGS = ["--suite", "spatial", "--tasks", "0", "--trials", "3", "--max-steps", "6
 
 
 @pytest.fixture(scope="module")
-def single_eval(run_dir, tmp_path_factory):
+def ported_eval(run_dir, tmp_path_factory):
+    """The training checkpoint in svla_jax.port's output format (weights only), evaluated with --config and
+    --assets by the CLI in a background process: (out, process). Started before single_eval, so that the two
+    evaluations (mostly single-threaded: texture uploads, tracing, XLA compiles) run side by side on two
+    cores; the worker test's two processes come after them."""
+    import flax.traverse_util as traverse_util
+    import jax
+
+    from eval.policy_loading import load_policy
+    from svla_jax.port.checkpoint import save_ported
+
+    root = tmp_path_factory.mktemp("ported")
+    trained = load_policy(run_dir, inference_layout=False)  # the checkpoint's own layout, as a port writes it
+    flat = {"/".join(k): np.asarray(v) for k, v in traverse_util.flatten_dict(jax.device_get(trained.params)).items()}
+    save_ported(root / "port", flat, {"format": "test", "lora": {"mode": "keep", "rank": 4, "alpha": 8.0}})
+    out = root / "eval"
+    argv = ["--checkpoint", str(root / "port"), "--config", config_path("semanticvla"), "--assets",
+            str(run_dir / "assets"), "--out", str(out)] + ARGS
+    # `python -m eval.main`, as a user runs it, in this process's environment: the same XLA flags (conftest.py);
+    # its output goes to a file, which no pipe buffer limits while nothing reads it
+    with open(root / "eval.log", "w") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "eval.main"] + argv, cwd=ROOT, stdout=log,
+                                stderr=subprocess.STDOUT)
+    yield out, proc
+    if proc.poll() is None:  # its test was not run
+        proc.kill()
+        proc.wait()
+
+
+@pytest.fixture(scope="module")
+def single_eval(run_dir, ported_eval, tmp_path_factory):
     """One evaluation of the training checkpoint (3 trials, one process): what the other runs compare with."""
     out = tmp_path_factory.mktemp("single") / "eval"
     assert eval_main.main(["--checkpoint", str(run_dir), "--out", str(out)] + ARGS) == 0
@@ -100,20 +146,10 @@ def test_missing_or_weights_only_checkpoints_are_explained(tmp_path, capsys):
     assert "holds no checkpoint" in capsys.readouterr().err
 
 
-def test_a_ported_checkpoint_evaluates_like_the_training_checkpoint(run_dir, single_eval, tmp_path):
+def test_a_ported_checkpoint_evaluates_like_the_training_checkpoint(single_eval, ported_eval):
     # svla_jax.port's output format (weights only) + --config + --assets: the same policy, the same episodes
-    import flax.traverse_util as traverse_util
-    import jax
-
-    from eval.policy_loading import load_policy
-    from svla_jax.port.checkpoint import save_ported
-
-    trained = load_policy(run_dir, inference_layout=False)  # the checkpoint's own layout, as a port writes it
-    flat = {"/".join(k): np.asarray(v) for k, v in traverse_util.flatten_dict(jax.device_get(trained.params)).items()}
-    save_ported(tmp_path / "port", flat, {"format": "test", "lora": {"mode": "keep", "rank": 4, "alpha": 8.0}})
-    out = tmp_path / "ported"
-    assert eval_main.main(["--checkpoint", str(tmp_path / "port"), "--config", config_path("semanticvla"),
-                           "--assets", str(run_dir / "assets"), "--out", str(out)] + ARGS) == 0
+    out, proc = ported_eval
+    assert proc.wait(timeout=600) == 0, (out.parent / "eval.log").read_text()[-3000:]
     np.testing.assert_array_equal(iio.imread(single_eval / "spatial_00.png"), iio.imread(out / "spatial_00.png"))
 
 
@@ -133,8 +169,9 @@ def test_the_inference_layout_acts_as_the_trained_one(run_dir):
     assert ("llm", "layers_0", "self_attn", "qkv_proj", "kernel") in paths
     batch = example_batch(trained.model_config, 3, trained.config.prompt_len, trained.config.text_len,
                           key=jax.random.PRNGKey(4))
-    ours = deployed.model.apply({"params": deployed.params}, batch)
-    reference = trained.model.apply({"params": trained.params}, batch)
+    # jitted: op by op, every op compiles on its own (with this process's XLA optimisations), twice as slow
+    ours = jax.jit(lambda p, b: deployed.model.apply({"params": p}, b))(deployed.params, batch)
+    reference = jax.jit(lambda p, b: trained.model.apply({"params": p}, b))(trained.params, batch)
     np.testing.assert_allclose(np.asarray(ours), np.asarray(reference), atol=1e-5)
 
 

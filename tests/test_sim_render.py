@@ -17,6 +17,18 @@ def env():
 
 
 @pytest.fixture(scope="module")
+def reset(env):
+    """jit(vmap(env.reset)), one function for the module's tests: traced and compiled once."""
+    return jax.jit(jax.vmap(env.reset))
+
+
+@pytest.fixture(scope="module")
+def render(env):
+    """jit(env.render) (the static background cache on: the env's default), shared like `reset`."""
+    return jax.jit(env.render)
+
+
+@pytest.fixture(scope="module")
 def robosuite_obs(env):
     """robosuite's camera observations (OpenGL row order, as LIBERO's env returns them) of init states 0, 1."""
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -50,9 +62,9 @@ def _mean_abs(a, b):
     return float(np.abs(a.astype(np.float64) - b.astype(np.float64)).mean())
 
 
-def test_images_match_robosuite_with_protocol_flip(env, robosuite_obs):
-    states = jax.jit(jax.vmap(env.reset))(jnp.arange(2))
-    images = np.asarray(jax.jit(env.render)(states))
+def test_images_match_robosuite_with_protocol_flip(reset, render, robosuite_obs):
+    states = reset(jnp.arange(2))
+    images = np.asarray(render(states))
     assert images.shape == (2, 2, SIZE, SIZE, 3) and images.dtype == np.uint8
     policy_view = robosuite_obs[:, :, ::-1, ::-1]  # LIBERO's eval: obs[::-1, ::-1] before the policy
     for world in range(2):
@@ -68,16 +80,16 @@ def test_images_match_robosuite_with_protocol_flip(env, robosuite_obs):
             assert err < 0.75 * min(wrong), (world, cam, err, wrong)
 
 
-def test_render_in_scan_follows_the_arm(env, full_trace):
+def test_render_in_scan_follows_the_arm(env, reset, render, full_trace):
     """Inside jit(lax.scan) over vmap(step) + render: both worlds open the gripper, world 0 also moves down."""
-    states = jax.jit(jax.vmap(env.reset))(jnp.zeros(2, jnp.int32))
+    states = reset(jnp.zeros(2, jnp.int32))
     move = jnp.zeros((4, 2, 7)).at[:, 0, 2].set(-1.0).at[:, :, 6].set(-1.0)
 
     def body(state, action):
         state = jax.vmap(env.step)(state, action)
         return state, env.render(state)
 
-    first = np.asarray(jax.jit(env.render)(states))
+    first = np.asarray(render(states))
     final, frames = jax.jit(lambda s, a: jax.lax.scan(body, s, a))(states, move)
     frames = np.asarray(frames)
     assert frames.shape == (4, 2, 2, SIZE, SIZE, 3)
@@ -108,21 +120,22 @@ def test_unknown_camera_is_an_error(env):
         CameraRenderer(env.mj_model, env.mx, 2, SIZE, cameras=("agentview", "frontcam"))
 
 
-def test_single_world_env_renders_an_unbatched_state(env):
+def test_single_world_env_renders_an_unbatched_state(env, reset):
     single = make_env("spatial", 0, image_size=SIZE, num_worlds=1)
     image = np.asarray(single.render(single.reset(0)))
     assert image.shape == (2, SIZE, SIZE, 3)
-    batched = np.asarray(env.render(jax.vmap(env.reset)(jnp.zeros(2, jnp.int32))))
+    # the batch reset jitted (op by op its compiles take ~8 s), rendered op by op as above
+    batched = np.asarray(env.render(reset(jnp.zeros(2, jnp.int32))))
     np.testing.assert_array_equal(image, batched[0])
 
 
-def test_static_background_cache_gives_the_full_trace(env, full_trace):
+def test_static_background_cache_gives_the_full_trace(env, reset, render, full_trace):
     """agentview's static geoms traced once + its moving geoms per call = the full trace, bit for bit, at
     two initial states (after steps that move the arm: test_render_in_scan_follows_the_arm); the wrist
     camera is traced in full at every call."""
     assert env.renderer().cached_cameras == ("agentview",) and env.renderer().cache_blocker is None
-    states = jax.jit(jax.vmap(env.reset))(jnp.arange(2))
-    cached = np.asarray(jax.jit(env.render)(states))
+    states = reset(jnp.arange(2))
+    cached = np.asarray(render(states))
     np.testing.assert_array_equal(cached, np.asarray(full_trace(states.data)))
     assert _mean_abs(cached[0, 0], cached[1, 0]) > 0.5  # the two initial states place the objects apart
 
