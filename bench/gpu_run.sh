@@ -82,17 +82,18 @@ case "$part" in
     # PROBE_INT8_MODES: default (XLA picks cuBLAS or Triton per GEMM; where it picks cuBLAS the int8 weights
     # are presumably widened to bf16 by a fusion of their own first, the suspected cause of int8's 22.1 ms)
     # and/or tritonany (every GEMM Triton can take goes to a Triton fusion, which can fuse the int8 -> bf16
-    # convert into the GEMM's operand load); a mode whose flag this XLA rejects is skipped, not fatal
+    # convert into the GEMM's operand load); an XLA that rejects the flag aborts that mode at start-up (its
+    # exit status in status.txt) and the next mode runs
     if [ "${PROBE_INT8:-1}" = 1 ]; then
       for mode in ${PROBE_INT8_MODES:-default}; do
         flags=""; [ "$mode" = tritonany ] && flags="--xla_gpu_triton_gemm_any=true"
-        XLA_FLAGS="$flags" python3 -c 'import jax; jax.devices()' > /dev/null 2>&1 || { echo "int8 $mode: flags rejected" >> "$OUT/status.txt"; continue; }
         XLA_FLAGS="$flags" timeout 150 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn --int8 \
           --projections fused --pack-vectors "${PROBE_PACK:-no}" ${PROBE_CACHE:+--cache-instruction} --batches 1,8 --runs 50 \
           --profile "/root/prof_int8_$mode" --out "$OUT/latency_probe.jsonl" > "$OUT/latency_int8_$mode.log" 2>&1
         echo "latency-probe int8 $mode exit $?" >> "$OUT/status.txt"
-        f=$(find "/root/prof_int8_$mode" -path '*_b1*' -name '*.xplane.pb' | head -n 1)
-        [ -n "$f" ] && flat_trace "$(dirname "$f")" "$OUT/semanticvla_b1_int8_$mode.xplane.pb"
+        # the batch-1 trace's folder (named after the layout: semanticvla_b1_fused[_packed][_cached])
+        trace=$(ls -d "/root/prof_int8_$mode"/semanticvla_b1_* 2>/dev/null | head -n 1)
+        [ -n "$trace" ] && flat_trace "$trace" "$OUT/semanticvla_b1_int8_$mode.xplane.pb"
       done
     fi
     ;;
