@@ -137,10 +137,11 @@ case "$part" in
     [ -e /root/sim_warm.log ] && cp /root/sim_warm.log /root/sim_warm.json "$OUT/" 2>/dev/null
     export MUJOCO_GL=egl
     # SIM_RENDER_CACHE: on,off (default) times the static background cache against full traces
+    # SIM_NJMAX: constraint rows per world, comma list (default 1024), e.g. 1024,512
     # SIM_WORLDS / SIM_SOLVERS / SIM_TIMEOUT fit it to the device time left (the first pairs measure first)
     timeout "${SIM_TIMEOUT:-560}" python -m bench.sim_speed --scene-dir "$SCENE" --worlds "${SIM_WORLDS:-2048,512,64}" \
       --image-size 128 --steps 10 --substep split --solver "${SIM_SOLVERS:-default,fast}" --physics-only \
-      --render-cache "${SIM_RENDER_CACHE:-on,off}" \
+      --render-cache "${SIM_RENDER_CACHE:-on,off}" --constraints-per-world "${SIM_NJMAX:-1024}" \
       ${SIM_PROFILE:+--profile /root/prof_sim} --out "$OUT/sim_speed.json" > "$OUT/sim_speed.log" 2>&1
     echo "sim_speed exit $?" >> "$OUT/status.txt"
     # SIM_PROFILE=1: a trace of the first measurement's rollout (python -m bench.profile_summary DIR --calls 1)

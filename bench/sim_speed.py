@@ -19,12 +19,15 @@ Solver: `--solver default|fast|safe` (Env's SOLVER_PRESETS; default = the scene'
 100 iterations, ls_iterations 50, tolerance 1e-8; fast = 10 iterations, safe = 20) and
 `--iterations`, `--ls-iterations`, `--tolerance` overriding the preset; all four take comma lists,
 and every combination is measured for each world count and substep mode. Each result records the
-settings in use (`solver`) and MJX-warp's solver iteration count in the last substep of every
+settings in use (`solver`, `constraint_buffer_per_world`) and MJX-warp's solver iteration count in the last substep of every
 control step (`solver_niter_max` / `_mean` over worlds and steps, `solver_niter_at_cap`: the share at
 the cap); random actions drive it harder than bench/sim_fidelity's scripted motion. The GPU run of
 the presets (docs/SIM.md, "Solver settings"):
 
     python -m bench.sim_speed --worlds 2048 --image-size 128 --steps 10 --physics-only --solver default,fast,safe
+
+`--constraints-per-world 1024,512` times the constraint-row buffer (MJX-warp's njmax): many solver
+kernels launch one thread per (world, row) of it, used or not.
 
 On CPU, physics only, as in docs/SIM.md's solver sweep:
 
@@ -39,7 +42,7 @@ import os
 import pathlib
 import time
 
-from bench.solver_sweep import add_solver_args, solver_grid
+from bench.solver_sweep import add_solver_args, comma_list, solver_grid
 
 
 def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, substep: str = "split",
@@ -104,6 +107,9 @@ def main() -> None:
     p.add_argument("--no-render", action="store_true", help="measure only without rendering")
     p.add_argument("--substep", default="split", help="split, forward_step, or a comma list of them")
     p.add_argument("--render-cache", default="on", help="on, off, or on,off: render.CameraRenderer's cache_static")
+    p.add_argument("--constraints-per-world", type=comma_list(int), default=[1024],
+                   help="Env's constraint-row buffer per world (MJX-warp's njmax), comma list; rows past it "
+                        "are dropped, so compare peak_constraints_per_world with it")
     add_solver_args(p)
     p.add_argument("--profile", help="a jax.profiler trace of the first measurement's rollout under DIR")
     p.add_argument("--out", default="sim_speed.json")
@@ -117,7 +123,7 @@ def main() -> None:
     modes = args.substep.split(",")
     if not set(modes) <= set(SUBSTEP_MODES):
         p.error(f"--substep: each of {args.substep!r} must be one of {SUBSTEP_MODES}")
-    solvers = solver_grid(p, args)
+    solvers = [dict(s, constraints_per_world=n) for s in solver_grid(p, args) for n in args.constraints_per_world]
     caches = args.render_cache.split(",")
     if not set(caches) <= {"on", "off"}:
         p.error(f"--render-cache: each of {args.render_cache!r} must be on or off")

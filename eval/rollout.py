@@ -43,6 +43,7 @@ class RolloutOutput(NamedTuple):
     final_frames: jax.Array  # uint8 [W, H, W, 3]: agentview at each world's success (or at the end)
     video: jax.Array  # uint8 [queries, video_worlds, H, W, 3]: agentview at every policy query
     bad_action: jax.Array  # bool [W]: the policy produced a non-finite action
+    buffer_overflow: jax.Array  # bool [W]: the world outgrew its constraint or contact buffer (Env.buffer_overflow)
 
 
 def make_rollout(env, act: Callable, protocol: Protocol, progress: Callable[[int], None] | None = None,
@@ -100,6 +101,7 @@ def make_rollout(env, act: Callable, protocol: Protocol, progress: Callable[[int
         (states, success, success_step, final_frames, framed), video = jax.lax.scan(
             query, carry, jnp.arange(protocol.num_queries))
         final_frames = jnp.where(framed[:, None, None, None], final_frames, env.render(states)[:, 0])
-        return RolloutOutput(success, success_step, final_frames, video, states.bad_action)
+        return RolloutOutput(success, success_step, final_frames, video, states.bad_action,
+                             env.buffer_overflow(states))
 
     return jax.jit(run)

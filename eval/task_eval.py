@@ -85,12 +85,19 @@ def evaluate_task(policy, suite: str, task_id: int, trial_ids: Sequence[int], op
         print(f"warning: the policy gave non-finite actions in trials {trial_ids[bad].tolist()} of "
               f"{suite}/{task_id} (those steps were not simulated; the trials count as failures)", file=sys.stderr)
         success = success & ~bad
+    overflow = np.asarray(result.buffer_overflow)
+    if overflow.any():
+        print(f"warning: trials {trial_ids[overflow].tolist()} of {suite}/{task_id} outgrew the simulator's "
+              f"constraint or contact buffer (Env constraints_per_world={env.constraints_per_world}, "
+              f"contacts_per_world={env.contacts_per_world}); what did not fit was dropped, so their physics "
+              "is suspect (they are counted as they ended)", file=sys.stderr)
     env_steps = len(trial_ids) * (protocol.wait_steps + protocol.num_queries * protocol.exec_steps)
     row = {"suite": suite, "task_id": task_id, "task": env.scene.task.name, "language": language,
            "checkpoint": policy.source, "step": policy.step,
            "trials": len(trial_ids), "successes": int(success.sum()), "success_rate": float(success.mean()),
            "trial_ids": trial_ids.tolist(), "success_steps": np.asarray(result.success_step).tolist(),
-           "nonfinite_action_trials": trial_ids[bad].tolist(), "max_steps": protocol.max_steps,
+           "nonfinite_action_trials": trial_ids[bad].tolist(),
+           "buffer_overflow_trials": trial_ids[overflow].tolist(), "max_steps": protocol.max_steps,
            "exec_steps": protocol.exec_steps, "wait_steps": protocol.wait_steps, "image_size": options.image_size,
            "center_crop": center_crop, "statistics": stats_name, "env_steps": int(env_steps), "seconds": seconds,
            "compile_seconds": compile_s, "env_steps_per_s": env_steps / seconds,

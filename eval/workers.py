@@ -98,8 +98,8 @@ def merge_task(out: pathlib.Path, count: int, key: str) -> tuple[dict, dict]:
     order = np.argsort([row["trial_ids"][0] for row in rows])
     rows, arrays = [rows[i] for i in order], [arrays[i] for i in order]
     merged = dict(rows[0])
-    for field in ("trial_ids", "success_steps", "nonfinite_action_trials", "devices"):
-        merged[field] = [value for row in rows for value in row[field]]
+    for field in ("trial_ids", "success_steps", "nonfinite_action_trials", "buffer_overflow_trials", "devices"):
+        merged[field] = [value for row in rows for value in row.get(field, [])]  # older rows lack the overflow one
     merged["trials"] = sum(row["trials"] for row in rows)
     merged["successes"] = sum(row["successes"] for row in rows)
     merged["success_rate"] = merged["successes"] / merged["trials"]

@@ -119,6 +119,9 @@ class ToyEnv:
     def success(self, states):
         return states.x >= 1.0
 
+    def buffer_overflow(self, states):
+        return states.x > 100.0  # stands in for a physics buffer outgrown
+
 
 def test_rollout_latches_success_at_the_first_step_within_the_limit():
     # speeds per world (exact in binary): 1/8 -> success after 8 steps; 1/4 -> 4; 1/16 -> 16 > max_steps: never
@@ -139,7 +142,7 @@ def test_rollout_latches_success_at_the_first_step_within_the_limit():
     # steps 4-6, x = 6/4 -> 150), else at the end (12/16 -> 75)
     np.testing.assert_array_equal(out.final_frames[:, 0, 0, 0], [112, 150, 75, 0])
     assert len(calls) == protocol.num_queries
-    assert not np.asarray(out.bad_action).any()
+    assert not np.asarray(out.bad_action).any() and not np.asarray(out.buffer_overflow).any()
 
 
 def test_rollout_reports_nonfinite_actions():

@@ -41,12 +41,13 @@ def test_merge_puts_worker_results_in_trial_order(tmp_path):
         append_result(directory, {"suite": "goal", "task_id": 3, "task": "t", "trials": len(ids),
                                   "successes": sum(i % 2 == 0 for i in ids), "trial_ids": ids,
                                   "success_steps": [10 * i for i in ids], "nonfinite_action_trials": [],
+                                  "buffer_overflow_trials": ids[-1:] if index else [],
                                   "devices": [f"gpu{index}"], "env_steps": 100 * len(ids),
                                   "seconds": 2.0 + index, "compile_seconds": 1.0})
     row, pictures = workers.merge_task(tmp_path, 2, key)
     assert row["trial_ids"] == [0, 1, 2, 3, 4] and row["success_steps"] == [0, 10, 20, 30, 40]
     assert row["successes"] == 3 and row["success_rate"] == 0.6 and row["devices"] == ["gpu0", "gpu1"]
-    assert row["seconds"] == 3.0 and row["env_steps_per_s"] == 500 / 3.0
+    assert row["seconds"] == 3.0 and row["env_steps_per_s"] == 500 / 3.0 and row["buffer_overflow_trials"] == [4]
     np.testing.assert_array_equal(pictures["final_frames"][:, 0, 0, 0], [0, 0, 0, 1, 1])
     assert pictures["video"].shape == (4, 4, 2, 2, 3)
     json.dumps(row)

@@ -3,7 +3,7 @@ import jax
 import numpy as np
 import pytest
 
-from svla_jax.sim import check_actions, make_env
+from svla_jax.sim import Env, check_actions, make_env
 from svla_jax.sim.fidelity import compare_with_robosuite
 
 
@@ -42,3 +42,19 @@ def test_nonfinite_action_is_not_simulated(env):
     assert np.all(np.isfinite(np.asarray(stepped.data.qpos)))
     with pytest.raises(ValueError, match=r"non-finite action .* world\(s\) \[0\]"):
         check_actions(stepped)
+
+
+def test_buffer_overflow_is_reported(env):
+    # LIBERO-Spatial task 0 has dozens of contacts once the objects rest; one per world cannot hold them
+    small = Env(env.scene, contacts_per_world=1)
+    action = np.array([0, 0, 0, 0, 0, 0, -1], np.float32)
+    stepped = jax.jit(small.step)(small.reset(0), action)
+    assert bool(small.buffer_overflow(stepped))
+    with pytest.raises(ValueError, match=r"world\(s\) \[0\] overflowed the buffer of contacts_per_world=1.*"
+                                         r"contacts_per_world=2"):
+        small.check_buffers(stepped)
+    fine = jax.jit(env.step)(env.reset(0), action)  # the default buffers hold it
+    assert not bool(env.buffer_overflow(fine))
+    env.check_buffers(fine)
+    with pytest.raises(ValueError, match="constraints_per_world must be >= 1"):
+        Env(env.scene, constraints_per_world=0)

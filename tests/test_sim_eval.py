@@ -91,6 +91,7 @@ def test_eval_main_runs_and_resumes(run_dir, single_eval, capsys):
     row = json.loads((out / "results.jsonl").read_text().splitlines()[0])
     assert row["env_steps"] == 3 * (2 + 2 * 3) and row["statistics"] == "suite_a" and row["center_crop"] is True
     assert len(row["success_steps"]) == 3 and not row["nonfinite_action_trials"] and row["trial_ids"] == [0, 1, 2]
+    assert row["buffer_overflow_trials"] == []
     for name in ("success_rates.png", "spatial_00.png", "spatial_00.gif"):
         assert (out / name).stat().st_size > 100, name
     # a rerun in the same --out finds the task done and only rewrites the summary

@@ -55,6 +55,14 @@ SOLVER_PRESETS = {
     "safe": {"iterations": 20},
 }
 
+# mujoco_warp's per-world overflow bits (its types.OverflowType) for the two buffers Env sizes, each
+# with the Env argument that sizes it. mujoco_warp latches them in data._impl.overflow from reset on
+# and drops the rows or contacts that do not fit, so an overflowed world's physics is wrong from then.
+BUFFER_OVERFLOW_BITS = {
+    "constraints_per_world": 0b00011,  # NEFC, NJMAX_NNZ: constraint rows
+    "contacts_per_world": 0b11100,  # BROADPHASE, NARROWPHASE, CCD: the contact buffer all worlds share
+}
+
 
 def solver_model(mj_model, solver: str = "default", *, solver_iterations: int | None = None,
                  ls_iterations: int | None = None, tolerance: float | None = None):
@@ -133,8 +141,14 @@ class Env:
         self.osc_params = osc.params_from_meta(self.meta["osc"])
         self.goal = self.meta["goal"]
         self.init_states = jnp.asarray(scene.init_states, jnp.float32)  # (N, 1 + nq + nv)
-        self._contacts = contacts_per_world * self.num_worlds
-        self._constraints = constraints_per_world
+        # MJX-warp's fixed buffers: constraint rows per world (njmax) and one contact buffer for all
+        # worlds (naconmax); `buffer_overflow` / `check_buffers` tell when a rollout outgrew them
+        self.contacts_per_world, self.constraints_per_world = int(contacts_per_world), int(constraints_per_world)
+        if min(self.contacts_per_world, self.constraints_per_world) < 1:
+            raise ValueError(f"contacts_per_world and constraints_per_world must be >= 1, got "
+                             f"{contacts_per_world} and {constraints_per_world}")
+        self._contacts = self.contacts_per_world * self.num_worlds
+        self._constraints = self.constraints_per_world
         self._forward = lambda d: mjx.forward(self.mx, d)
         if substep not in SUBSTEP_MODES:
             raise ValueError(f"substep must be one of {SUBSTEP_MODES}, got {substep!r}")
@@ -261,9 +275,27 @@ class Env:
         """(batch..., n_clauses) bool: each conjunct of the goal. Outside vmap, like `success`."""
         return bddl_goal.clause_values(self.goal, state.data, self.mj_model.ngeom)
 
+    def buffer_overflow(self, state: State) -> jnp.ndarray:
+        """(batch...) bool: the world dropped constraint rows or contacts since its reset (a buffer was full)."""
+        return (state.data._impl.overflow & sum(BUFFER_OVERFLOW_BITS.values())) != 0
+
+    def check_buffers(self, state: State) -> None:
+        """Raise ValueError if any world of `state` overflowed its constraint or contact buffer since
+        reset: the rows or contacts past it were dropped, so its physics is wrong from then."""
+        overflow = np.asarray(state.data._impl.overflow).reshape(-1)
+        sizes = {"constraints_per_world": self.constraints_per_world, "contacts_per_world": self.contacts_per_world}
+        full = [(name, np.flatnonzero(overflow & bits).tolist()) for name, bits in BUFFER_OVERFLOW_BITS.items()]
+        full = [(name, worlds) for name, worlds in full if worlds]
+        if full:
+            raise ValueError("; ".join(f"world(s) {worlds[:16]} overflowed the buffer of {name}={sizes[name]}"
+                                       for name, worlds in full)
+                             + ". What did not fit was dropped, so those worlds' physics is wrong: build the Env "
+                             "with more, e.g. " + ", ".join(f"{name}={2 * sizes[name]}" for name, _ in full) + ".")
+
     def object_positions(self, state: State) -> dict:
         """{object name: (batch..., 3) body position} for the task's objects and fixtures."""
         return {name: state.data.xpos[..., i, :] for name, i in self.meta["object_body_ids"].items()}
+
 
 
 def check_actions(state: State) -> None:
