@@ -66,8 +66,17 @@ case "$part" in
       # (mode cublas: command buffers on, XLA's Triton GEMMs off, so every matmul goes to cuBLAS)
       flags=""; [ "$mode" = off ] && flags="--xla_gpu_enable_command_buffer="
       [ "$mode" = cublas ] && flags="--xla_gpu_enable_triton_gemm=false"
+      # (cublas-never / cublas-capture: also XLA's command buffer update mode NEVER_UPDATE /
+      # CAPTURE_CMD_NEVER_UPDATE: the CUDA graph is recorded once against stable virtual addresses, the
+      # buffers remapped under it, instead of updating its nodes when a buffer moves; the JSON line's
+      # fresh_inputs_check shows the actions still follow the inputs)
+      [ "$mode" = cublas-never ] && flags="--xla_gpu_enable_triton_gemm=false --xla_gpu_command_buffer_update_mode=NEVER_UPDATE"
+      [ "$mode" = cublas-capture ] && flags="--xla_gpu_enable_triton_gemm=false --xla_gpu_command_buffer_update_mode=CAPTURE_CMD_NEVER_UPDATE"
       # each mode: the LLM's separate q/k/v, gate/up weights, then the fused layout (llama.fuse_projections)
-      XLA_FLAGS="$flags" timeout 200 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn \
+      # PROBE_VLOG=1: XLA logs each command buffer update (how many allocations moved, how many commands
+      # were re-recorded and how long it took) into the mode's log
+      vlog=""; [ -n "${PROBE_VLOG:-}" ] && vlog="TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=command_buffer_thunk=3,command_buffer_cmd=1"
+      env $vlog XLA_FLAGS="$flags" timeout 200 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn \
         --batches 1 --runs 50 --projections "${PROBE_PROJECTIONS:-separate,fused}" --pack-vectors "${PROBE_PACK:-no}" \
         ${PROBE_CACHE:+--cache-instruction} --profile "/root/prof_$mode" \
         --out "$OUT/latency_probe.jsonl" > "$OUT/latency_$mode.log" 2>&1

@@ -50,6 +50,26 @@ def _emit(result: dict, out: str | None):
             f.write(line + "\n")
 
 
+def _fresh_inputs_check(compiled, params, batch, model_config, batch_size: int, prompt_len: int, text_len: int):
+    """The compiled call on inputs in new device buffers: the same batch copied (its actions must equal the
+    timed batch's) and another batch (they must differ). A CUDA graph replayed with stale buffer
+    addresses (XLA's command buffer update modes) would fail the first or the second."""
+    import jax
+    import jax.numpy as jnp
+    from svla_jax.models import example_batch
+
+    reference = jax.device_get(compiled(params, batch))
+    other = example_batch(model_config, batch_size, prompt_len, text_len, key=jax.random.PRNGKey(7))
+    if "instruction" in batch:  # the cached instruction kept; the images and proprio differ
+        other["instruction"] = batch["instruction"]
+    other_actions = jax.device_get(compiled(params, other))
+    copied = jax.tree.map(lambda x: jnp.array(x, copy=True), batch)
+    again = jax.device_get(compiled(params, copied))
+    return dict(same_inputs_max_diff=float(jnp.abs(again - reference).max()),
+                other_inputs_max_diff=float(jnp.abs(other_actions - reference).max()),
+                actions_abs_mean=float(jnp.abs(reference).mean()))
+
+
 def random_bf16_params(model, model_config, prompt_len: int, text_len: int):
     """N(0, 0.02) bf16 weights of the model's shapes (bench/random_weights.py: without compiling the
     model's own initialiser)."""
@@ -121,6 +141,8 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
                 print(f"[{name}] {label} batch {batch_size} compiled in {compile_seconds:.1f} s", file=sys.stderr,
                       flush=True)
                 seconds = _median_seconds(lambda: jax.block_until_ready(compiled(call_params, batch)), runs)
+                fresh = _fresh_inputs_check(compiled, call_params, batch, model_config, batch_size, prompt_len,
+                                            config.text_len)
                 if profile:  # a few more calls under the profiler: python -m bench.profile_summary reads it
                     suffix = "".join(f"_{part}" for part in label.split("+") if part != "separate")
                     with jax.profiler.trace(os.path.join(profile, f"{name.replace(':', '_')}_b{batch_size}{suffix}")):
@@ -132,7 +154,8 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
                            init_s=round(init_seconds, 1), attention_impl=model_config.attention_impl or "default",
                            sequence_multiple=model_config.token_multiple, weights="int8" if int8 else "bf16", lora="merged", projections=layout,
                            vectors_packed=packed, weight_arrays=len(jax.tree.leaves(call_params)),
-                           instruction_cached=cache_instruction,
+                           instruction_cached=cache_instruction, fresh_inputs_check=fresh,
+                           xla_flags=os.environ.get("XLA_FLAGS", ""),
                            int8_action_error_vs_bf16=action_error,
                            device=str(jax.devices()[0].device_kind), jax=jax.__version__), out)
             del call_params
