@@ -150,3 +150,11 @@ def test_rollout_reports_nonfinite_actions():
     act = lambda params, images, proprio: jnp.full((2, 2, 7), params)
     out = make_rollout(env, act, Protocol(max_steps=2, exec_steps=2, wait_steps=0))(jnp.nan, jnp.arange(2))
     assert np.asarray(out.bad_action).all()
+
+
+def test_rollout_reports_outgrown_physics_buffers():
+    env = ToyEnv(2)  # its buffer_overflow stands in for MJX-warp's latched overflow bits: x > 100
+    act = lambda params, images, proprio: jnp.zeros((2, 2, 7)).at[:, :, 0].set(params[:, None])
+    out = make_rollout(env, act, Protocol(max_steps=2, exec_steps=2, wait_steps=0))(jnp.array([60.0, 1.0]),
+                                                                                    jnp.arange(2))
+    np.testing.assert_array_equal(out.buffer_overflow, [True, False])
