@@ -45,6 +45,10 @@ def parse(argv: list[str]):
                         "a count or all")
     p.add_argument("--worker", help=argparse.SUPPRESS)  # i/n: run trial slice i of n (set by eval/workers.py)
     p.add_argument("--video-trials", type=int, default=4, help="trials recorded in each task's GIF (0: none)")
+    p.add_argument("--contacts-per-world", type=int, default=256,
+                   help="the simulator's contact buffer per world (raise it if a task row lists buffer_overflow_trials)")
+    p.add_argument("--constraints-per-world", type=int, default=1024,
+                   help="the simulator's constraint-row buffer per world (likewise)")
     p.add_argument("--sim-cache", help="scene cache directory (default $SVLA_SIM_CACHE or ~/.cache/svla_jax/sim)")
     p.add_argument("--out", help="output directory (default <checkpoint>/eval)")
     p.add_argument("--weights", choices=("inference", "trained"), default="inference",
@@ -95,7 +99,8 @@ def _options(args):
 
     return EvalOptions(max_steps=args.max_steps, wait_steps=args.wait_steps, exec_steps=args.exec_steps,
                        image_size=args.image_size, center_crop=args.center_crop, unnorm_key=args.unnorm_key,
-                       video_trials=args.video_trials, sim_cache=args.sim_cache)
+                       video_trials=args.video_trials, sim_cache=args.sim_cache,
+                       contacts_per_world=args.contacts_per_world, constraints_per_world=args.constraints_per_world)
 
 
 def _worker_slice(spec: str, trials: int) -> range:
@@ -127,6 +132,9 @@ def main(argv: list[str] | None = None) -> int:
         plan = [(suite, task) for suite in _suites(args.suite) for task in _task_ids(suite, args.tasks)]
         if args.trials < 1:
             raise ValueError(f"--trials must be >= 1, got {args.trials}")
+        for flag in ("contacts_per_world", "constraints_per_world"):
+            if getattr(args, flag) < 1:
+                raise ValueError(f"--{flag.replace('_', '-')} must be >= 1, got {getattr(args, flag)}")
         if not pathlib.Path(args.checkpoint).exists():
             raise ValueError(f"checkpoint {pathlib.Path(args.checkpoint).absolute()} does not exist; give a training "
                              f"workdir, a <workdir>/checkpoints/<step> directory, or a `python -m svla_jax.port` output")

@@ -28,6 +28,8 @@ class EvalOptions:
     unnorm_key: str | None = None
     video_trials: int = 4
     sim_cache: str | None = None
+    contacts_per_world: int = 256  # the simulator's buffers (svla_jax.sim.Env)
+    constraints_per_world: int = 1024
 
 
 def evaluate_task(policy, suite: str, task_id: int, trial_ids: Sequence[int], options: EvalOptions,
@@ -49,7 +51,8 @@ def evaluate_task(policy, suite: str, task_id: int, trial_ids: Sequence[int], op
     trial_ids = np.asarray(list(trial_ids), np.int32)
     cameras = ("agentview", "robot0_eye_in_hand")[:policy.model_config.num_images]
     env = make_env(suite, task_id, image_size=options.image_size, cache_dir=options.sim_cache,
-                   num_worlds=len(trial_ids), cameras=cameras)
+                   num_worlds=len(trial_ids), cameras=cameras, contacts_per_world=options.contacts_per_world,
+                   constraints_per_world=options.constraints_per_world)
     if trial_ids.max() >= env.num_init_states:
         raise ValueError(f"--trials {trial_ids.max() + 1} exceeds the {env.num_init_states} packaged initial states "
                          f"of {suite}/{task_id}; use at most {env.num_init_states}")
@@ -88,9 +91,9 @@ def evaluate_task(policy, suite: str, task_id: int, trial_ids: Sequence[int], op
     overflow = np.asarray(result.buffer_overflow)
     if overflow.any():
         print(f"warning: trials {trial_ids[overflow].tolist()} of {suite}/{task_id} outgrew the simulator's "
-              f"constraint or contact buffer (Env constraints_per_world={env.constraints_per_world}, "
-              f"contacts_per_world={env.contacts_per_world}); what did not fit was dropped, so their physics "
-              "is suspect (they are counted as they ended)", file=sys.stderr)
+              f"constraint or contact buffer (--constraints-per-world {env.constraints_per_world}, "
+              f"--contacts-per-world {env.contacts_per_world}); what did not fit was dropped, so their physics "
+              "is suspect (they are counted as they ended): rerun with larger values", file=sys.stderr)
     env_steps = len(trial_ids) * (protocol.wait_steps + protocol.num_queries * protocol.exec_steps)
     row = {"suite": suite, "task_id": task_id, "task": env.scene.task.name, "language": language,
            "checkpoint": policy.source, "step": policy.step,

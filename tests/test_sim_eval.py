@@ -128,6 +128,7 @@ def test_trials_spread_over_worker_processes_merge_into_one_task_result(run_dir,
     (["--exec-steps", "9"], "exceeds the policy's chunk of 8"),
     (["--config.model.no_such_key=1"], "no_such_key"),
     (["--devices", "x"], "--devices 'x': give all or a positive count"),
+    (["--constraints-per-world", "0"], "--constraints-per-world must be >= 1, got 0"),
 ])
 def test_bad_arguments_are_named(run_dir, tmp_path, capsys, extra, message):
     args = ["--checkpoint", str(run_dir), "--out", str(tmp_path / "bad")] + ARGS + extra

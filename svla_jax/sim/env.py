@@ -297,7 +297,6 @@ class Env:
         return {name: state.data.xpos[..., i, :] for name, i in self.meta["object_body_ids"].items()}
 
 
-
 def check_actions(state: State) -> None:
     """Raise ValueError if any world of `state` was stepped with a non-finite action."""
     bad = np.asarray(state.bad_action)
