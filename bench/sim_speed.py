@@ -19,10 +19,10 @@ Solver: `--solver default|fast|safe` (Env's SOLVER_PRESETS; default = the scene'
 100 iterations, ls_iterations 50, tolerance 1e-8; fast = 10 iterations, safe = 20) and
 `--iterations`, `--ls-iterations`, `--tolerance` overriding the preset; all four take comma lists,
 and every combination is measured for each world count and substep mode. Each result records the
-settings in use (`solver`, `constraint_buffer_per_world`) and MJX-warp's solver iteration count in the last substep of every
-control step (`solver_niter_max` / `_mean` over worlds and steps, `solver_niter_at_cap`: the share at
-the cap); random actions drive it harder than bench/sim_fidelity's scripted motion. The GPU run of
-the presets (docs/SIM.md, "Solver settings"):
+settings in use (`solver`, `constraint_buffer_per_world`) and MJX-warp's solver iteration count in
+the last substep of every control step (`solver_niter_max` / `_mean` over worlds and steps,
+`solver_niter_at_cap`: the share at the cap); random actions drive it harder than
+bench/sim_fidelity's scripted motion. The GPU run of the presets (docs/SIM.md, "Solver settings"):
 
     python -m bench.sim_speed --worlds 2048 --image-size 128 --steps 10 --physics-only --solver default,fast,safe
 
