@@ -65,13 +65,13 @@ case "$part" in
     for mode in ${PROBE_MODES:-default off}; do
       # (mode cublas: command buffers on, XLA's Triton GEMMs off, so every matmul goes to cuBLAS)
       flags=""; [ "$mode" = off ] && flags="--xla_gpu_enable_command_buffer="
-      [ "$mode" = cublas ] && flags="--xla_gpu_enable_triton_gemm=false"
+      case "$mode" in cublas*) flags="--xla_gpu_enable_triton_gemm=false" ;; esac
       # (cublas-never / cublas-capture: also XLA's command buffer update mode NEVER_UPDATE /
       # CAPTURE_CMD_NEVER_UPDATE: the CUDA graph is recorded once against stable virtual addresses, the
       # buffers remapped under it, instead of updating its nodes when a buffer moves; the JSON line's
       # fresh_inputs_check shows the actions still follow the inputs)
-      [ "$mode" = cublas-never ] && flags="--xla_gpu_enable_triton_gemm=false --xla_gpu_command_buffer_update_mode=NEVER_UPDATE"
-      [ "$mode" = cublas-capture ] && flags="--xla_gpu_enable_triton_gemm=false --xla_gpu_command_buffer_update_mode=CAPTURE_CMD_NEVER_UPDATE"
+      [ "$mode" = cublas-never ] && flags="$flags --xla_gpu_command_buffer_update_mode=NEVER_UPDATE"
+      [ "$mode" = cublas-capture ] && flags="$flags --xla_gpu_command_buffer_update_mode=CAPTURE_CMD_NEVER_UPDATE"
       # each mode: the LLM's separate q/k/v, gate/up weights, then the fused layout (llama.fuse_projections)
       # PROBE_VLOG=1: XLA logs each command buffer update (how many allocations moved, how many commands
       # were re-recorded and how long it took) into the mode's log

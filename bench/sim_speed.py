@@ -89,8 +89,8 @@ def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, s
             "env_steps_per_s": num_worlds * steps / seconds, "ms_per_control_step": 1e3 * seconds / steps,
             "first_call_s": compile_s, "build_s": build_s, "device": str(jax.devices()[0]),
             "peak_contacts_per_world": float(contacts.max()) / num_worlds, "contact_buffer_per_world":
-            env._contacts // num_worlds, "peak_constraints_per_world": int(constraints.max()),
-            "constraint_buffer_per_world": env._constraints,
+            env.contacts_per_world, "peak_constraints_per_world": int(constraints.max()),
+            "constraint_buffer_per_world": env.constraints_per_world,
             "image_checksum_finite": bool(jnp.all(jnp.isfinite(checksums))),
             "qpos_finite": bool(jnp.all(jnp.isfinite(final.data.qpos)))}
 

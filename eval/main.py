@@ -45,9 +45,10 @@ def parse(argv: list[str]):
                         "a count or all")
     p.add_argument("--worker", help=argparse.SUPPRESS)  # i/n: run trial slice i of n (set by eval/workers.py)
     p.add_argument("--video-trials", type=int, default=4, help="trials recorded in each task's GIF (0: none)")
-    p.add_argument("--contacts-per-world", type=int, default=256,
-                   help="the simulator's contact buffer per world (raise it if a task row lists buffer_overflow_trials)")
-    p.add_argument("--constraints-per-world", type=int, default=1024,
+    p.add_argument("--contacts-per-world", type=int,
+                   help="the simulator's contact buffer per world (default: svla_jax.sim.Env's; raise it if a "
+                        "task row lists buffer_overflow_trials)")
+    p.add_argument("--constraints-per-world", type=int,
                    help="the simulator's constraint-row buffer per world (likewise)")
     p.add_argument("--sim-cache", help="scene cache directory (default $SVLA_SIM_CACHE or ~/.cache/svla_jax/sim)")
     p.add_argument("--out", help="output directory (default <checkpoint>/eval)")
@@ -133,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.trials < 1:
             raise ValueError(f"--trials must be >= 1, got {args.trials}")
         for flag in ("contacts_per_world", "constraints_per_world"):
-            if getattr(args, flag) < 1:
+            if getattr(args, flag) is not None and getattr(args, flag) < 1:
                 raise ValueError(f"--{flag.replace('_', '-')} must be >= 1, got {getattr(args, flag)}")
         if not pathlib.Path(args.checkpoint).exists():
             raise ValueError(f"checkpoint {pathlib.Path(args.checkpoint).absolute()} does not exist; give a training "

@@ -28,8 +28,8 @@ class EvalOptions:
     unnorm_key: str | None = None
     video_trials: int = 4
     sim_cache: str | None = None
-    contacts_per_world: int = 256  # the simulator's buffers (svla_jax.sim.Env)
-    constraints_per_world: int = 1024
+    contacts_per_world: int | None = None  # the simulator's buffers; None: svla_jax.sim.Env's defaults
+    constraints_per_world: int | None = None
 
 
 def evaluate_task(policy, suite: str, task_id: int, trial_ids: Sequence[int], options: EvalOptions,
@@ -50,9 +50,10 @@ def evaluate_task(policy, suite: str, task_id: int, trial_ids: Sequence[int], op
 
     trial_ids = np.asarray(list(trial_ids), np.int32)
     cameras = ("agentview", "robot0_eye_in_hand")[:policy.model_config.num_images]
+    buffers = {name: getattr(options, name) for name in ("contacts_per_world", "constraints_per_world")
+               if getattr(options, name) is not None}
     env = make_env(suite, task_id, image_size=options.image_size, cache_dir=options.sim_cache,
-                   num_worlds=len(trial_ids), cameras=cameras, contacts_per_world=options.contacts_per_world,
-                   constraints_per_world=options.constraints_per_world)
+                   num_worlds=len(trial_ids), cameras=cameras, **buffers)
     if trial_ids.max() >= env.num_init_states:
         raise ValueError(f"--trials {trial_ids.max() + 1} exceeds the {env.num_init_states} packaged initial states "
                          f"of {suite}/{task_id}; use at most {env.num_init_states}")

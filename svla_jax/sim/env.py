@@ -147,8 +147,6 @@ class Env:
         if min(self.contacts_per_world, self.constraints_per_world) < 1:
             raise ValueError(f"contacts_per_world and constraints_per_world must be >= 1, got "
                              f"{contacts_per_world} and {constraints_per_world}")
-        self._contacts = self.contacts_per_world * self.num_worlds
-        self._constraints = self.constraints_per_world
         self._forward = lambda d: mjx.forward(self.mx, d)
         if substep not in SUBSTEP_MODES:
             raise ValueError(f"substep must be one of {SUBSTEP_MODES}, got {substep!r}")
@@ -183,7 +181,8 @@ class Env:
                              f"dtype {index_or_key.dtype}")
         flat = self.init_states[jnp.clip(index, 0, self.num_init_states - 1)]
         nq = self.mj_model.nq
-        data = mjx.make_data(self.mj_model, impl="warp", naconmax=self._contacts, njmax=self._constraints)
+        data = mjx.make_data(self.mj_model, impl="warp", naconmax=self.contacts_per_world * self.num_worlds,
+                             njmax=self.constraints_per_world)
         data = data.replace(time=flat[0], qpos=flat[1:1 + nq], qvel=flat[1 + nq:])
         data = self._forward(data)
         return State(data=data, goal_ori=jnp.asarray(self.meta["osc"]["initial_goal_ori"], jnp.float32),
