@@ -63,12 +63,14 @@ def _graph_id_reader(plane):
                                if st.metadata_id == graph_stat), None)
 
 
-def kernel_sources(space) -> dict[str, str]:
-    """{kernel name: JAX op path} for every HLO instruction of the programs in the trace's metadata plane
-    (XLA names a fusion's kernel after the instruction, '.' and '-' as '_')."""
+def kernel_sources(space) -> list[dict[str, str]]:
+    """One {kernel name: JAX op path} per program in the trace's metadata plane, for every HLO instruction
+    with an op path (XLA names a fusion's kernel after the instruction, '.' and '-' as '_'). Programs
+    compiled in the same process reuse names ('loop_convert_fusion_12'), so resolve_sources picks, per
+    plane, the programs whose kernels actually ran."""
     from tensorflow.compiler.xla.service import hlo_pb2
 
-    sources = {}
+    programs = []
     for plane in space.planes:
         if plane.name != "/host:metadata":
             continue
@@ -78,12 +80,27 @@ def kernel_sources(space) -> dict[str, str]:
                 if stat_names.get(stat.metadata_id) != "Hlo Proto" or not stat.bytes_value:
                     continue
                 module = hlo_pb2.HloProto.FromString(stat.bytes_value).hlo_module
+                sources = {}
                 for computation in module.computations:
                     for instruction in computation.instructions:
                         if instruction.metadata.op_name:
                             key = re.sub(r"[.\-]", "_", instruction.name)
                             sources.setdefault(key, instruction.metadata.op_name)
-    return sources
+                programs.append(sources)
+    return programs
+
+
+def resolve_sources(programs: list[dict[str, str]], kernel_names) -> dict[str, str]:
+    """One {kernel name: op path} for a plane's kernels: where several programs define a name, the one
+    that accounts for more of the plane's distinct kernel names wins (the program that was profiled,
+    not a helper compiled beside it, e.g. bench.latency's encode_instruction)."""
+    names = set(kernel_names)
+    ranked = sorted(programs, key=lambda sources: -len(names.intersection(sources)))
+    resolved = {}
+    for sources in ranked:
+        for name, op_path in sources.items():
+            resolved.setdefault(name, op_path)
+    return resolved
 
 
 def source_group(op_path: str) -> str:
@@ -96,7 +113,7 @@ def source_group(op_path: str) -> str:
 
 
 def summarise_plane(plane, calls: int | None = None, gap_us: float = 200.0,
-                    sources: dict[str, str] | None = None) -> dict | None:
+                    sources: list[dict[str, str]] | None = None) -> dict | None:
     """calls: how many program executions the trace holds (default: the 'XLA Modules' line's count,
     else the number of idle-separated segments). Segments: runs of kernels with no idle gap over gap_us.
     sources (kernel_sources): also group the kernel time by model code ('by_source')."""
@@ -134,6 +151,7 @@ def summarise_plane(plane, calls: int | None = None, gap_us: float = 200.0,
     span_ps = sum(seg_end(seg) - seg[0][0] for seg in segments)
     by_source = collections.defaultdict(lambda: [0, 0])
     if sources is not None:
+        sources = resolve_sources(sources, {name for _, _, name, _ in kernels})
         for start, stop, name, _ in kernels:
             group = source_group(sources[name]) if name in sources else f"[{kind_of(name)}] {name[:60]}"
             by_source[group][0] += 1

@@ -117,3 +117,27 @@ def test_by_source_attributes_fusion_kernels_to_model_code(tmp_path):
                       "dino/blocks_N/norm1/reduce_sum": (1, 0.005),
                       "[gemm] nvjet_sm90_tst_128x304": (1, 0.04)}
     assert "by_source" not in summarise(str(tmp_path), calls=1)[0]
+
+
+def test_by_source_prefers_the_program_that_ran(tmp_path):
+    # bench.latency compiles encode_instruction beside the profiled forward; both programs name a fusion
+    # 'loop_convert_fusion.1'. The forward's kernels are the ones on the stream, so its op path wins.
+    hlo_pb2 = pytest.importorskip("tensorflow.compiler.xla.service.hlo_pb2")
+    space = xplane_pb2.XSpace()
+    meta = space.planes.add(name="/host:metadata")
+    meta.stat_metadata[1].id, meta.stat_metadata[1].name = 1, "Hlo Proto"
+    programs = (("jit_encode(1)", (("loop_convert_fusion.1", "jit(f)/encode_instruction/siglip_text/layers_0/norm1/convert"),)),
+                ("jit_forward(2)", (("loop_convert_fusion.1", "jit(f)/encode_images/blocks_0/norm1/convert"),
+                                    ("loop_add_fusion.2", "jit(f)/llm/layers_0/add"))))
+    for index, (module, instructions) in enumerate(programs, start=1):
+        proto = hlo_pb2.HloProto()
+        computation = proto.hlo_module.computations.add(name="main")
+        for name, op_path in instructions:
+            computation.instructions.add(name=name, opcode="fusion").metadata.op_name = op_path
+        meta.event_metadata[index].id, meta.event_metadata[index].name = index, module
+        meta.event_metadata[index].stats.add(metadata_id=1, bytes_value=proto.SerializeToString())
+    gpu = space.planes.add(name="/device:GPU:0")
+    _line(gpu, "Stream #1", [("loop_convert_fusion_1", 0, 10), ("loop_add_fusion_2", 20, 5)], {})
+    (tmp_path / "s.xplane.pb").write_bytes(space.SerializeToString())
+    [s] = summarise(str(tmp_path), calls=1, by_source=True)
+    assert {g["source"] for g in s["by_source"]} == {"encode_images/blocks_N/norm1/convert", "llm/layers_N/add"}
