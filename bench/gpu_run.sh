@@ -7,6 +7,7 @@
 #                                 # CONFIGS=openvla_oft in a second call)
 #   bash bench/gpu_run.sh latency-probe  # issue 7 batch 1 with CUDA graphs on / off, profiles (about 2 x 60 s),
 #                                 # then weight-only int8 at batch 1 and 8
+#   bash bench/gpu_run.sh int8-gemm  # issue 7 weight-only int8 GEMMs at the LLM's batch-1 shapes (bench/int8_matmul.py)
 #   bash bench/gpu_run.sh train   # issue 5 train step: JAX full pipeline and LLM alone, each with its PEFT reference
 #   bash bench/gpu_run.sh sim     # issue 6 MJX env-steps/s at 64/512/2048 worlds, default vs fast solver
 #
@@ -92,11 +93,15 @@ case "$part" in
     # are presumably widened to bf16 by a fusion of their own first, the suspected cause of int8's 22.1 ms)
     # and/or tritonany (every GEMM Triton can take goes to a Triton fusion, which can fuse the int8 -> bf16
     # convert into the GEMM's operand load); an XLA that rejects the flag aborts that mode at start-up (its
-    # exit status in status.txt) and the next mode runs
+    # exit status in status.txt) and the next mode runs; pallas: the int8 GEMMs in svla_jax/models/int8_matmul.py's
+    # Triton kernel, which reads the int8 bytes (the bf16 GEMMs left, heads and projectors, on cuBLAS)
     if [ "${PROBE_INT8:-1}" = 1 ]; then
-      for mode in ${PROBE_INT8_MODES:-default}; do
-        flags=""; [ "$mode" = tritonany ] && flags="--xla_gpu_triton_gemm_any=true"
+      for mode in ${PROBE_INT8_MODES:-pallas default}; do
+        flags=""; impl=xla
+        [ "$mode" = tritonany ] && flags="--xla_gpu_triton_gemm_any=true"
+        [ "$mode" = pallas ] && flags="--xla_gpu_enable_triton_gemm=false" && impl=pallas
         XLA_FLAGS="$flags" timeout 150 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn --int8 \
+          --int8-matmul $impl \
           --projections fused --pack-vectors "${PROBE_PACK:-no}" ${PROBE_CACHE:+--cache-instruction} --batches 1,8 --runs 50 \
           --profile "/root/prof_int8_$mode" --out "$OUT/latency_probe.jsonl" > "$OUT/latency_int8_$mode.log" 2>&1
         echo "latency-probe int8 $mode exit $?" >> "$OUT/status.txt"
@@ -105,6 +110,10 @@ case "$part" in
         [ -n "$trace" ] && flat_trace "$trace" "$OUT/semanticvla_b1_int8_$mode.xplane.pb"
       done
     fi
+    ;;
+  int8-gemm)  # the LLM's four batch-1 GEMMs: bf16, int8 widened by XLA, int8 in the Pallas kernel over tilings
+    timeout 240 python -m bench.int8_matmul --rows 128 --out "$OUT/int8_matmul.jsonl" > "$OUT/int8_matmul.log" 2>&1
+    echo "int8-gemm exit $?" >> "$OUT/status.txt"
     ;;
   train)  # 0.8: leaves room for a sim-warm process started beside it (on an 80 GB H100 alone: TRAIN_MEM_FRACTION=0.95)
     export XLA_PYTHON_CLIENT_MEM_FRACTION=${TRAIN_MEM_FRACTION:-0.8}

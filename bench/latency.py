@@ -85,19 +85,16 @@ def random_bf16_params(model, model_config, prompt_len: int, text_len: int):
 
 def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attention_impl: str | None, out,
               int8: bool = False, profile: str | None = None, layouts: tuple[str, ...] = ("separate",),
-              packings: tuple[bool, ...] = (False,), cache_instruction: bool = False):
-    """cache_instruction: time the per-step call with the instruction encoded beforehand
+              packings: tuple[bool, ...] = (False,), cache_instruction: bool = False, int8_matmul: str = "auto"):
+    """int8_matmul: the int8 GEMMs' implementation (svla_jax/models/int8_matmul.py: auto, xla, pallas).
+    cache_instruction: time the per-step call with the instruction encoded beforehand
     (SemanticVLA.encode_instruction: the text tower and FiLM layers, once per episode), not in the call.
     layouts: "separate" (q/k/v, gate/up as in the checkpoint) and/or "fused" (llama.fuse_projections),
     measured back to back on the same weights; packings: each layout with its weight arrays as they are
     (False) and/or with the 0-/1-D ones packed into one array per dtype (True: deploy.pack_vectors)."""
-    import jax
-    import jax.numpy as jnp
-
     sys.path.insert(0, ROOT)
     from svla_jax.config_loader import load_config
-    from svla_jax.models import SemanticVLA, SemanticVLAConfig, example_batch
-    from svla_jax.models.deploy import pack_vectors, to_inference
+    from svla_jax.models import SemanticVLA, SemanticVLAConfig
 
     overrides = ["model.dtype=bfloat16", f"prompt_len={prompt_len}"]
     if attention_impl:
@@ -109,6 +106,21 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
     params = random_bf16_params(model, model_config, prompt_len, config.text_len)
     init_seconds = time.time() - start
     print(f"[{name}] random bf16 weights in {init_seconds:.1f} s", file=sys.stderr, flush=True)
+    from svla_jax.models import int8_matmul as int8_gemm
+
+    with int8_gemm.use(int8_matmul):  # (at trace time: every jit below lowers under it)
+        _bench_layouts(name, model_config, params, batches, runs, prompt_len, config, out, int8, profile, layouts,
+                       packings, cache_instruction, int8_matmul, init_seconds)
+
+
+def _bench_layouts(name, model_config, params, batches, runs, prompt_len, config, out, int8, profile, layouts,
+                   packings, cache_instruction, int8_matmul, init_seconds):
+    import jax
+    import jax.numpy as jnp
+
+    from svla_jax.models import SemanticVLA, example_batch
+    from svla_jax.models.deploy import pack_vectors, to_inference
+
     # Inference runs with the LoRA adapters merged into the base weights (as OFT deploys): one matmul per
     # linear layer instead of three, and the PyTorch reference has no adapters either.
     for layout in layouts:  # "separate" merges the adapters; "fused" then also fuses (the previous layout freed)
@@ -152,7 +164,8 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
                            actions_per_s=round(batch_size * model_config.action_chunk / seconds, 1),
                            llm_seq_len=model_config.seq_len(prompt_len), compile_s=round(compile_seconds, 1),
                            init_s=round(init_seconds, 1), attention_impl=model_config.attention_impl or "default",
-                           sequence_multiple=model_config.token_multiple, weights="int8" if int8 else "bf16", lora="merged", projections=layout,
+                           sequence_multiple=model_config.token_multiple, weights="int8" if int8 else "bf16",
+                           int8_matmul=int8_matmul if int8 else None, lora="merged", projections=layout,
                            vectors_packed=packed, weight_arrays=len(jax.tree.leaves(call_params)),
                            instruction_cached=cache_instruction, fresh_inputs_check=fresh,
                            xla_flags=os.environ.get("XLA_FLAGS", ""),
@@ -208,6 +221,9 @@ def main(argv=None):
                         help="model.attention_impl (default: the config's, 'auto')")
     parser.add_argument("--torch", action="store_true", help="also measure the PyTorch eager reference")
     parser.add_argument("--int8", action="store_true", help="weight-only int8 (reports its action error vs bf16)")
+    parser.add_argument("--int8-matmul", default="auto", choices=["auto", "xla", "pallas"],
+                        help="with --int8: XLA's GEMM on the widened weights, or the Pallas kernel that reads the "
+                        "int8 bytes (svla_jax/models/int8_matmul.py); auto: Pallas on a GPU")
     parser.add_argument("--projections", default="separate",
                         help="LLM weight layout(s), comma list: separate (q/k/v, gate/up) and/or fused "
                         "(qkv_proj, gate_up_proj: llama.fuse_projections), measured back to back")
@@ -229,7 +245,7 @@ def main(argv=None):
     if args.part == "jax":
         for name in names:
             bench_jax(name, batches, args.runs, args.prompt_len, args.attention_impl, args.out, args.int8,
-                      args.profile, layouts, PACKINGS[args.pack_vectors], args.cache_instruction)
+                      args.profile, layouts, PACKINGS[args.pack_vectors], args.cache_instruction, args.int8_matmul)
         return
     if args.part == "torch":
         for name in names:
@@ -240,7 +256,7 @@ def main(argv=None):
     common = ["--batches", args.batches, "--runs", str(args.runs), "--prompt-len", str(args.prompt_len)]
     common += ["--out", args.out] if args.out else []
     jax_args = ["--attention-impl", args.attention_impl] if args.attention_impl else []
-    jax_args += ["--int8"] if args.int8 else []
+    jax_args += ["--int8", "--int8-matmul", args.int8_matmul] if args.int8 else []
     jax_args += ["--projections", args.projections, "--pack-vectors", args.pack_vectors]
     jax_args += ["--cache-instruction"] if args.cache_instruction else []
     jax_args += ["--profile", args.profile] if args.profile else []

@@ -16,6 +16,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from svla_jax.models.int8_matmul import int8_matmul
+
 Initializer = Callable[..., jax.Array]
 
 
@@ -77,9 +79,10 @@ class Dense(nn.Module):
         fan_in = x.shape[-1]
         kernel = self.param("kernel", self.kernel_init, (fan_in, self.features), self.param_dtype)
         x = x.astype(self.dtype)
-        y = jnp.einsum("...i,io->...o", x, kernel.astype(self.dtype))
         if self.has_variable("params", "kernel_scale"):  # weight-only int8 (see quantize.py)
-            y = y * self.get_variable("params", "kernel_scale").astype(self.dtype)
+            y = int8_matmul(x, kernel, self.get_variable("params", "kernel_scale"))
+        else:
+            y = jnp.einsum("...i,io->...o", x, kernel.astype(self.dtype))
         if self.use_bias:
             bias_init = self.bias_init or torch_bias_init(fan_in)
             bias = self.param("bias", bias_init, (self.features,), self.param_dtype)

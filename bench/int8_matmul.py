@@ -1,0 +1,114 @@
+"""Weight-only int8 GEMMs at the LLM's batch-1 shapes: bf16 (XLA), int8 widened by XLA, int8 in the
+Pallas kernel (svla_jax/models/int8_matmul.py) over a few tilings. One JSON line per (shape, variant):
+
+    python -m bench.int8_matmul [--rows 128] [--out int8_matmul.jsonl]
+
+Each variant runs the shape's GEMM `--repeat` times in one jitted program (a chain, so XLA cannot drop
+any), median of `--runs` calls; the line gives microseconds per GEMM and the weight bytes it read per
+microsecond (GB/s at the memory floor: the kernel's bytes once). Also checks each int8 variant against
+the int8 weights' exact product in float32 (max error relative to the largest magnitude).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+# Llama-2-7B's fused inference layout (deploy.to_inference: qkv_proj, gate_up_proj) and its o / down projections
+LLM_SHAPES = {"qkv_proj": (4096, 12288), "o_proj": (4096, 4096), "gate_up_proj": (4096, 22016),
+              "down_proj": (11008, 4096)}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--rows", type=int, default=128, help="activation rows (batch-1 LLM sequence, padded)")
+    parser.add_argument("--runs", type=int, default=30)
+    parser.add_argument("--repeat", type=int, default=8, help="GEMMs per timed call")
+    parser.add_argument("--shapes", default=",".join(LLM_SHAPES))
+    parser.add_argument("--tilings", default="auto,128x64x128,128x128x128,128x32x128,128x64x64,64x64x128",
+                        help="Pallas tilings block_m x block_n x block_k[xwarps[xstages]]; 'auto' = default_tiling")
+    parser.add_argument("--out")
+    args = parser.parse_args(argv)
+
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    sys.path.insert(0, ROOT)
+    from svla_jax.models.int8_matmul import Tiling, default_tiling, int8_matmul
+
+    out = open(args.out, "a") if args.out else None
+
+    def emit(record):
+        line = json.dumps(dict(record, device=str(jax.devices()[0].device_kind), jax=jax.__version__))
+        print(line, flush=True)
+        if out:
+            out.write(line + "\n")
+            out.flush()
+
+    def timed(fn, *operands):
+        compiled = jax.jit(fn).lower(*operands).compile()
+        result = jax.block_until_ready(compiled(*operands))
+        times = []
+        for _ in range(args.runs):
+            start = time.perf_counter()
+            jax.block_until_ready(compiled(*operands))
+            times.append(time.perf_counter() - start)
+        return float(np.median(times)) / args.repeat * 1e6, result
+
+    def chain(matmul):
+        # y_{i+1} = x + 1e-3 * y_i[:, :K] keeps each GEMM's input dependent on the last (K <= N here, or tiled)
+        def run(x, *weights):
+            y = matmul(x, *weights)
+            for _ in range(args.repeat - 1):
+                k = x.shape[1]
+                feed = jnp.tile(y, (1, -(-k // y.shape[1])))[:, :k]
+                y = matmul(x + (1e-3 * feed).astype(x.dtype), *weights)
+            return y
+        return run
+
+    key = jax.random.PRNGKey(0)
+    for name in args.shapes.split(","):
+        k, n = LLM_SHAPES[name]
+        kx, kw, ks = jax.random.split(jax.random.fold_in(key, n), 3)
+        x = jax.random.normal(kx, (args.rows, k), jnp.bfloat16)
+        w8 = jax.random.randint(kw, (k, n), -127, 128, jnp.int8)
+        scale = jax.random.uniform(ks, (n,), jnp.float32, 1e-3, 1e-2)
+        w16 = (w8.astype(jnp.float32) * scale).astype(jnp.bfloat16)
+        reference = np.asarray(jnp.dot(x.astype(jnp.float32), w8.astype(jnp.float32)) * scale)
+        base = dict(shape=name, rows=args.rows, k=k, n=n)
+
+        def record(variant, us, weight_bytes, result=None, **extra):
+            error = None
+            if result is not None:  # only the first GEMM of the chain sees x itself: recompute it
+                error = float(np.max(np.abs(np.asarray(result, np.float32) - reference)) / np.max(np.abs(reference)))
+            emit(dict(base, variant=variant, us_per_gemm=round(us, 2), weight_gb_per_s=round(weight_bytes / us / 1e3, 1),
+                      rel_error=error, **extra))
+
+        us, _ = timed(chain(lambda a, b: jnp.dot(a, b)), x, w16)
+        record("bf16 xla", us, w16.size * 2)
+        one = lambda impl, tiling=None: jax.jit(lambda a, b, c: int8_matmul(a, b, c, impl, tiling))(x, w8, scale)
+        us, _ = timed(chain(lambda a, b, c: int8_matmul(a, b, c, "xla")), x, w8, scale)
+        record("int8 xla", us, w8.size, one("xla"))
+        for spec in args.tilings.split(","):
+            if spec == "auto":
+                tiling = default_tiling(args.rows, k, n)
+            else:
+                parts = [int(p) for p in spec.split("x")]
+                tiling = Tiling(*parts)
+            if tiling is None or k % tiling.block_k or n % tiling.block_n:
+                continue
+            try:
+                us, _ = timed(chain(lambda a, b, c, t=tiling: int8_matmul(a, b, c, "pallas", t)), x, w8, scale)
+                record("int8 pallas", us, w8.size, one("pallas", tiling), tiling=spec if spec != "auto" else
+                       f"auto {tiling.block_m}x{tiling.block_n}x{tiling.block_k}x{tiling.num_warps}x{tiling.num_stages}")
+            except Exception as error:  # a tiling Triton rejects (shared memory, registers): report it, go on
+                emit(dict(base, variant="int8 pallas", tiling=spec, error=f"{type(error).__name__}: {str(error)[:300]}"))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,149 @@
+"""Weight-only int8 matmul: y = (x @ int8 kernel) * scale, with the int8 -> bf16 widening inside the GEMM.
+
+At batch 1 a forward is bound by reading its weights, so int8 weights only help if the GEMM reads the
+int8 bytes themselves. XLA widens an int8 operand to bf16 by a fusion of its own wherever it hands
+the product to cuBLAS, which reads the weights twice. The Pallas (Triton) kernel here loads an int8
+tile, widens it in registers and multiplies it on the tensor cores, so each weight byte is read once.
+
+    int8_matmul(x [..., K] bf16, kernel [K, N] int8, scale [N] f32) -> [..., N] in x's dtype
+
+`implementation`: 'xla' (jnp.einsum on the widened kernel; any backend), 'pallas' (the Triton kernel;
+GPU, or anywhere with interpret=True), 'auto' (pallas on a GPU for the shapes it tiles, else xla).
+`use(...)` sets the default for the code traced under it, as jax.default_matmul_precision does, so a
+whole model can be switched without threading a flag through every Dense:
+
+    with int8_matmul.use("xla"):
+        compiled = jax.jit(forward).lower(params, batch).compile()
+"""
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import functools
+import threading
+
+import jax
+import jax.numpy as jnp
+from jax.experimental import pallas as pl
+
+IMPLEMENTATIONS = ("auto", "xla", "pallas")
+_setting = threading.local()
+
+
+@dataclasses.dataclass(frozen=True)
+class Tiling:
+    """One Triton program computes a [block_m, block_n] tile of y, looping over K in block_k steps."""
+
+    block_m: int
+    block_n: int
+    block_k: int
+    num_warps: int = 4
+    num_stages: int = 4
+
+
+@contextlib.contextmanager
+def use(implementation: str, tiling: Tiling | None = None):
+    """Trace-time default for int8_matmul calls that pass no implementation (see the module docstring)."""
+    _check(implementation)
+    previous = getattr(_setting, "value", ("auto", None))
+    _setting.value = (implementation, tiling)
+    try:
+        yield
+    finally:
+        _setting.value = previous
+
+
+def _check(implementation: str) -> None:
+    if implementation not in IMPLEMENTATIONS:
+        raise ValueError(f"int8 matmul implementation {implementation!r} is not one of {IMPLEMENTATIONS}")
+
+
+def _pow2_at_least(n: int) -> int:
+    size = 1
+    while size < n:
+        size *= 2
+    return size
+
+
+def default_tiling(m: int, k: int, n: int) -> Tiling | None:
+    """A tiling for [m, k] @ [k, n], or None where the kernel does not tile the shape (K and N must be
+    multiples of 16, the smallest Triton dot). Few rows (the weight-bound case): the whole M in one tile
+    and narrow N tiles, so there are enough programs to keep every SM streaming weights."""
+    if k % 16 or n % 16:
+        return None
+    block_m = min(128, max(16, _pow2_at_least(m)))
+    block_n = next((b for b in (128, 64, 32, 16) if n % b == 0 and (n // b) * -(-m // block_m) >= 128), None)
+    block_n = block_n or next(b for b in (128, 64, 32, 16) if n % b == 0)
+    block_k = next(b for b in (128, 64, 32, 16) if k % b == 0)
+    return Tiling(block_m, block_n, block_k)
+
+
+def _kernel(x_ref, w_ref, scale_ref, y_ref, *, block_k: int, k_steps: int):
+    # x_ref [block_m, K], w_ref [K, block_n] int8, scale_ref [block_n], y_ref [block_m, block_n]
+    def step(i, acc):
+        x = x_ref[:, pl.ds(i * block_k, block_k)]
+        w = w_ref[pl.ds(i * block_k, block_k), :].astype(x.dtype)  # widened in registers, not in memory
+        return acc + jnp.dot(x, w, preferred_element_type=jnp.float32)
+
+    acc = jax.lax.fori_loop(0, k_steps, step, jnp.zeros(y_ref.shape, jnp.float32))
+    y_ref[...] = (acc * scale_ref[...].astype(jnp.float32)[None, :]).astype(y_ref.dtype)
+
+
+@functools.partial(jax.jit, static_argnames=("tiling", "interpret"))
+def pallas_int8_matmul(x2d: jax.Array, kernel: jax.Array, scale: jax.Array, tiling: Tiling,
+                       interpret: bool = False) -> jax.Array:
+    """x2d [M, K], kernel [K, N] int8, scale [N] -> [M, N]; M is padded to a multiple of block_m."""
+    m, k = x2d.shape
+    n = kernel.shape[1]
+    if kernel.shape[0] != k or scale.shape != (n,):
+        raise ValueError(f"int8 matmul shapes do not match: x {x2d.shape}, kernel {kernel.shape}, scale {scale.shape}")
+    if k % tiling.block_k or n % tiling.block_n:
+        raise ValueError(f"{tiling} does not tile K={k}, N={n}: block_k and block_n must divide them")
+    padded_m = -(-m // tiling.block_m) * tiling.block_m
+    x_padded = jnp.pad(x2d, ((0, padded_m - m), (0, 0))) if padded_m != m else x2d
+    compiler_params = None
+    if not interpret:
+        from jax.experimental.pallas import triton as pl_triton
+
+        compiler_params = pl_triton.CompilerParams(num_warps=tiling.num_warps, num_stages=tiling.num_stages)
+    y = pl.pallas_call(
+        functools.partial(_kernel, block_k=tiling.block_k, k_steps=k // tiling.block_k),
+        out_shape=jax.ShapeDtypeStruct((padded_m, n), x2d.dtype),
+        grid=(padded_m // tiling.block_m, n // tiling.block_n),
+        in_specs=[pl.BlockSpec((tiling.block_m, k), lambda i, j: (i, 0)),
+                  pl.BlockSpec((k, tiling.block_n), lambda i, j: (0, j)),
+                  pl.BlockSpec((tiling.block_n,), lambda i, j: (j,))],
+        out_specs=pl.BlockSpec((tiling.block_m, tiling.block_n), lambda i, j: (i, j)),
+        compiler_params=compiler_params,
+        interpret=interpret,
+        name="int8_matmul",
+    )(x_padded, kernel, scale)
+    return y[:m] if padded_m != m else y
+
+
+def xla_int8_matmul(x: jax.Array, kernel: jax.Array, scale: jax.Array) -> jax.Array:
+    y = jnp.einsum("...i,io->...o", x, kernel.astype(x.dtype))
+    return y * scale.astype(x.dtype)
+
+
+def int8_matmul(x: jax.Array, kernel: jax.Array, scale: jax.Array, implementation: str | None = None,
+                tiling: Tiling | None = None) -> jax.Array:
+    """x [..., K], kernel [K, N] int8, scale [N] -> [..., N] in x's dtype (see the module docstring)."""
+    default_impl, default_tiling_ = getattr(_setting, "value", ("auto", None))
+    implementation = implementation or default_impl
+    _check(implementation)
+    tiling = tiling or default_tiling_
+    if implementation == "auto":
+        on_gpu = jax.default_backend() == "gpu"
+        implementation = "pallas" if on_gpu and (tiling or default_tiling(
+            x.size // x.shape[-1], kernel.shape[0], kernel.shape[1])) else "xla"
+    if implementation == "xla":
+        return xla_int8_matmul(x, kernel, scale)
+    x2d = x.reshape(-1, x.shape[-1])
+    tiling = tiling or default_tiling(x2d.shape[0], kernel.shape[0], kernel.shape[1])
+    if tiling is None:
+        raise ValueError(f"the Pallas int8 matmul does not tile a [{kernel.shape[0]}, {kernel.shape[1]}] kernel "
+                         "(K and N must be multiples of 16): use implementation='xla' or 'auto'")
+    interpret = jax.default_backend() != "gpu"  # CPU: Pallas's interpreter, for tests
+    y = pallas_int8_matmul(x2d, kernel, scale, tiling, interpret=interpret)
+    return y.reshape(*x.shape[:-1], kernel.shape[1])
