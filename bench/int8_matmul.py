@@ -28,7 +28,7 @@ def main(argv=None) -> int:
     parser.add_argument("--runs", type=int, default=30)
     parser.add_argument("--repeat", type=int, default=8, help="GEMMs per timed call")
     parser.add_argument("--shapes", default=",".join(LLM_SHAPES))
-    parser.add_argument("--tilings", default="auto,128x64x128,128x128x128,128x32x128,128x64x64,64x64x128",
+    parser.add_argument("--tilings", default="auto,128x64x128,128x128x128x8x3,128x32x128,128x64x64x4x3,128x128x64x8x4,128x256x64x8x3",
                         help="Pallas tilings block_m x block_n x block_k[xwarps[xstages]]; 'auto' = default_tiling")
     parser.add_argument("--out")
     args = parser.parse_args(argv)
