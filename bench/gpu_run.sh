@@ -97,11 +97,13 @@ case "$part" in
     # Triton kernel, which reads the int8 bytes (the bf16 GEMMs left, heads and projectors, on cuBLAS)
     if [ "${PROBE_INT8:-1}" = 1 ]; then
       for mode in ${PROBE_INT8_MODES:-pallas default}; do
-        flags=""; impl=xla
+        flags=""; impl=xla; layers=${PROBE_INT8_LAYERS:-all}
         [ "$mode" = tritonany ] && flags="--xla_gpu_triton_gemm_any=true"
-        [ "$mode" = pallas ] && flags="--xla_gpu_enable_triton_gemm=false" && impl=pallas
+        # (pallas: auto, so only weight-bound products, <= 256 rows, take the kernel; by default the LLM's
+        # layers alone are int8, the only weight-bound GEMMs at batch 1)
+        [ "$mode" = pallas ] && flags="--xla_gpu_enable_triton_gemm=false" && impl=auto && layers=${PROBE_INT8_LAYERS:-llm}
         XLA_FLAGS="$flags" timeout 150 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn --int8 \
-          --int8-matmul $impl \
+          --int8-matmul $impl --int8-layers $layers \
           --projections fused --pack-vectors "${PROBE_PACK:-no}" ${PROBE_CACHE:+--cache-instruction} --batches 1,8 --runs 50 \
           --profile "/root/prof_int8_$mode" --out "$OUT/latency_probe.jsonl" > "$OUT/latency_int8_$mode.log" 2>&1
         echo "latency-probe int8 $mode exit $?" >> "$OUT/status.txt"

@@ -85,8 +85,10 @@ def random_bf16_params(model, model_config, prompt_len: int, text_len: int):
 
 def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attention_impl: str | None, out,
               int8: bool = False, profile: str | None = None, layouts: tuple[str, ...] = ("separate",),
-              packings: tuple[bool, ...] = (False,), cache_instruction: bool = False, int8_matmul: str = "auto"):
-    """int8_matmul: the int8 GEMMs' implementation (svla_jax/models/int8_matmul.py: auto, xla, pallas).
+              packings: tuple[bool, ...] = (False,), cache_instruction: bool = False, int8_matmul: str = "auto",
+              int8_layers: str = "all"):
+    """int8_matmul: the int8 GEMMs' implementation (svla_jax/models/int8_matmul.py: auto, xla, pallas);
+    int8_layers: which kernels become int8 (all: quantize.DEFAULT_PATTERN, llm: the LLM's layers only).
     cache_instruction: time the per-step call with the instruction encoded beforehand
     (SemanticVLA.encode_instruction: the text tower and FiLM layers, once per episode), not in the call.
     layouts: "separate" (q/k/v, gate/up as in the checkpoint) and/or "fused" (llama.fuse_projections),
@@ -110,11 +112,11 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
 
     with int8_gemm.use(int8_matmul):  # (at trace time: every jit below lowers under it)
         _bench_layouts(name, model_config, params, batches, runs, prompt_len, config, out, int8, profile, layouts,
-                       packings, cache_instruction, int8_matmul, init_seconds)
+                       packings, cache_instruction, int8_matmul, int8_layers, init_seconds)
 
 
 def _bench_layouts(name, model_config, params, batches, runs, prompt_len, config, out, int8, profile, layouts,
-                   packings, cache_instruction, int8_matmul, init_seconds):
+                   packings, cache_instruction, int8_matmul, int8_layers, init_seconds):
     import jax
     import jax.numpy as jnp
 
@@ -128,9 +130,10 @@ def _bench_layouts(name, model_config, params, batches, runs, prompt_len, config
         model = SemanticVLA(model_config)
         run_params, action_error = params, None
         if int8:  # weight-only int8, with its action error against the bf16 weights it came from
-            from svla_jax.models.quantize import quantize_int8
+            from svla_jax.models.quantize import DEFAULT_PATTERN, LLM_PATTERN, quantize_int8
 
-            run_params = jax.jit(quantize_int8)(params)
+            pattern = LLM_PATTERN if int8_layers == "llm" else DEFAULT_PATTERN
+            run_params = jax.jit(lambda p: quantize_int8(p, pattern))(params)
             check = example_batch(model_config, 8, prompt_len, config.text_len, key=jax.random.PRNGKey(2))
             apply = jax.jit(lambda p, b: model.apply({"params": p}, b))
             error = jnp.abs(apply(run_params, check) - apply(params, check))
@@ -165,7 +168,8 @@ def _bench_layouts(name, model_config, params, batches, runs, prompt_len, config
                            llm_seq_len=model_config.seq_len(prompt_len), compile_s=round(compile_seconds, 1),
                            init_s=round(init_seconds, 1), attention_impl=model_config.attention_impl or "default",
                            sequence_multiple=model_config.token_multiple, weights="int8" if int8 else "bf16",
-                           int8_matmul=int8_matmul if int8 else None, lora="merged", projections=layout,
+                           int8_matmul=int8_matmul if int8 else None,
+                           int8_layers=int8_layers if int8 else None, lora="merged", projections=layout,
                            vectors_packed=packed, weight_arrays=len(jax.tree.leaves(call_params)),
                            instruction_cached=cache_instruction, fresh_inputs_check=fresh,
                            xla_flags=os.environ.get("XLA_FLAGS", ""),
@@ -224,6 +228,8 @@ def main(argv=None):
     parser.add_argument("--int8-matmul", default="auto", choices=["auto", "xla", "pallas"],
                         help="with --int8: XLA's GEMM on the widened weights, or the Pallas kernel that reads the "
                         "int8 bytes (svla_jax/models/int8_matmul.py); auto: Pallas on a GPU")
+    parser.add_argument("--int8-layers", default="all", choices=["all", "llm"],
+                        help="with --int8: every block's kernels (towers, text tower, LLM) or the LLM's alone")
     parser.add_argument("--projections", default="separate",
                         help="LLM weight layout(s), comma list: separate (q/k/v, gate/up) and/or fused "
                         "(qkv_proj, gate_up_proj: llama.fuse_projections), measured back to back")
@@ -245,7 +251,8 @@ def main(argv=None):
     if args.part == "jax":
         for name in names:
             bench_jax(name, batches, args.runs, args.prompt_len, args.attention_impl, args.out, args.int8,
-                      args.profile, layouts, PACKINGS[args.pack_vectors], args.cache_instruction, args.int8_matmul)
+                      args.profile, layouts, PACKINGS[args.pack_vectors], args.cache_instruction, args.int8_matmul,
+                      args.int8_layers)
         return
     if args.part == "torch":
         for name in names:
@@ -256,7 +263,7 @@ def main(argv=None):
     common = ["--batches", args.batches, "--runs", str(args.runs), "--prompt-len", str(args.prompt_len)]
     common += ["--out", args.out] if args.out else []
     jax_args = ["--attention-impl", args.attention_impl] if args.attention_impl else []
-    jax_args += ["--int8", "--int8-matmul", args.int8_matmul] if args.int8 else []
+    jax_args += ["--int8", "--int8-matmul", args.int8_matmul, "--int8-layers", args.int8_layers] if args.int8 else []
     jax_args += ["--projections", args.projections, "--pack-vectors", args.pack_vectors]
     jax_args += ["--cache-instruction"] if args.cache_instruction else []
     jax_args += ["--profile", args.profile] if args.profile else []

@@ -8,7 +8,9 @@ tile, widens it in registers and multiplies it on the tensor cores, so each weig
     int8_matmul(x [..., K] bf16, kernel [K, N] int8, scale [N] f32) -> [..., N] in x's dtype
 
 `implementation`: 'xla' (jnp.einsum on the widened kernel; any backend), 'pallas' (the Triton kernel;
-GPU, or anywhere with interpret=True), 'auto' (pallas on a GPU for the shapes it tiles, else xla).
+GPU, or Pallas's interpreter elsewhere), 'auto' (pallas on a GPU where the product is weight-bound, at
+most WEIGHT_BOUND_ROWS rows, and the kernel tiles the shape; else xla: with more rows the GEMM is
+compute-bound, where cuBLAS is the faster kernel and int8 bytes save little).
 `use(...)` sets the default for the code traced under it, as jax.default_matmul_precision does, so a
 whole model can be switched without threading a flag through every Dense:
 
@@ -27,6 +29,8 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
 IMPLEMENTATIONS = ("auto", "xla", "pallas")
+# 2 x rows FLOPs per int8 weight byte: at 256 rows that is the H100's bf16 ridge (989 TFLOP/s over 3.35 TB/s)
+WEIGHT_BOUND_ROWS = 256
 _setting = threading.local()
 
 
@@ -126,17 +130,24 @@ def xla_int8_matmul(x: jax.Array, kernel: jax.Array, scale: jax.Array) -> jax.Ar
     return y * scale.astype(x.dtype)
 
 
+def resolve_implementation(implementation: str, rows: int, kernel_shape: tuple[int, int],
+                           tiling: Tiling | None = None, backend: str | None = None) -> str:
+    """'auto' -> 'pallas' on a GPU for a weight-bound product (<= WEIGHT_BOUND_ROWS rows) the kernel tiles,
+    else 'xla'; 'xla' and 'pallas' stay as they are."""
+    _check(implementation)
+    if implementation != "auto":
+        return implementation
+    weight_bound = rows <= WEIGHT_BOUND_ROWS and (tiling or default_tiling(rows, *kernel_shape))
+    return "pallas" if (backend or jax.default_backend()) == "gpu" and weight_bound else "xla"
+
+
 def int8_matmul(x: jax.Array, kernel: jax.Array, scale: jax.Array, implementation: str | None = None,
                 tiling: Tiling | None = None) -> jax.Array:
     """x [..., K], kernel [K, N] int8, scale [N] -> [..., N] in x's dtype (see the module docstring)."""
     default_impl, default_tiling_ = getattr(_setting, "value", ("auto", None))
     implementation = implementation or default_impl
-    _check(implementation)
     tiling = tiling or default_tiling_
-    if implementation == "auto":
-        on_gpu = jax.default_backend() == "gpu"
-        implementation = "pallas" if on_gpu and (tiling or default_tiling(
-            x.size // x.shape[-1], kernel.shape[0], kernel.shape[1])) else "xla"
+    implementation = resolve_implementation(implementation, x.size // x.shape[-1], kernel.shape, tiling)
     if implementation == "xla":
         return xla_int8_matmul(x, kernel, scale)
     x2d = x.reshape(-1, x.shape[-1])

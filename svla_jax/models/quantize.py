@@ -16,6 +16,9 @@ import jax.numpy as jnp
 # The big matrices: every linear layer of the LLM's and both ViTs' blocks (not embeddings, heads,
 # projectors or norms, whose bytes are a small share and whose precision matters more).
 DEFAULT_PATTERN = r"^(llm/layers_\d+|dino/blocks_\d+|siglip/blocks_\d+|siglip_text/layers_\d+)/"
+# The LLM's layers alone: at batch 1 only the LLM's GEMMs are weight-bound (about 128 rows); the towers
+# multiply 2 x 256 rows per image pair, compute-bound, where int8 weights save little time.
+LLM_PATTERN = r"^llm/layers_\d+/"
 
 
 def quantize_int8(params: Any, pattern: str = DEFAULT_PATTERN) -> dict:
