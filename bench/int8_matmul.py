@@ -28,8 +28,9 @@ def main(argv=None) -> int:
     parser.add_argument("--runs", type=int, default=30)
     parser.add_argument("--repeat", type=int, default=8, help="GEMMs per timed call")
     parser.add_argument("--shapes", default=",".join(LLM_SHAPES))
-    parser.add_argument("--tilings", default="auto,128x64x128,128x128x128x8x3,128x32x128,128x64x64x4x3,128x128x64x8x4,128x256x64x8x3",
-                        help="Pallas tilings block_m x block_n x block_k[xwarps[xstages]]; 'auto' = default_tiling")
+    parser.add_argument("--tilings", default="auto,128x64x128,128x128x128x8x3,128x32x128,128x256x64x8x3,128x128x64x8x3x2,128x256x64x8x3x2",
+                        help="Pallas tilings block_m x block_n x block_k[xwarps[xstages[xsplit_k]]]; 'auto' = "
+                        "default_tiling")
     parser.add_argument("--out")
     args = parser.parse_args(argv)
 
@@ -99,12 +100,13 @@ def main(argv=None) -> int:
             else:
                 parts = [int(p) for p in spec.split("x")]
                 tiling = Tiling(*parts)
-            if tiling is None or k % tiling.block_k or n % tiling.block_n:
+            if tiling is None or k % (tiling.block_k * tiling.split_k) or n % tiling.block_n:
                 continue
             try:
                 us, _ = timed(chain(lambda a, b, c, t=tiling: int8_matmul(a, b, c, "pallas", t)), x, w8, scale)
                 record("int8 pallas", us, w8.size, one("pallas", tiling), tiling=spec if spec != "auto" else
-                       f"auto {tiling.block_m}x{tiling.block_n}x{tiling.block_k}x{tiling.num_warps}x{tiling.num_stages}")
+                       f"auto {tiling.block_m}x{tiling.block_n}x{tiling.block_k}x{tiling.num_warps}x{tiling.num_stages}"
+                       f"x{tiling.split_k}")
             except Exception as error:  # a tiling Triton rejects (shared memory, registers): report it, go on
                 emit(dict(base, variant="int8 pallas", tiling=spec, error=f"{type(error).__name__}: {str(error)[:300]}"))
     return 0

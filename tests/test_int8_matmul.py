@@ -94,3 +94,19 @@ def test_lowers_to_triton_for_a_gpu(k, n):
     lowered = jax.jit(lambda x, w, s: gemm.pallas_int8_matmul(x, w, s, tiling)).trace(*operands).lower(
         lowering_platforms=("cuda",))
     assert "triton" in lowered.as_text()
+
+
+def test_split_k_matches_numpy_and_lowers():
+    x, kernel, scale, reference = _operands(24, 256, 64, seed=3)
+    tiling = gemm.Tiling(32, 32, 32, split_k=4)
+    y = gemm.int8_matmul(x, kernel, scale, "pallas", tiling)
+    assert y.shape == (24, 64) and y.dtype == jnp.bfloat16
+    assert np.abs(np.asarray(y, np.float64) - reference).max() / np.abs(reference).max() < 8e-3
+    with pytest.raises(ValueError, match="split_k must divide"):
+        gemm.int8_matmul(x, kernel, scale, "pallas", gemm.Tiling(32, 32, 128, split_k=4))
+    operands = (jax.ShapeDtypeStruct((128, 4096), jnp.bfloat16), jax.ShapeDtypeStruct((4096, 4096), jnp.int8),
+                jax.ShapeDtypeStruct((4096,), jnp.float32))
+    big = gemm.Tiling(128, 128, 64, num_warps=8, num_stages=3, split_k=4)
+    lowered = jax.jit(lambda a, b, c: gemm.pallas_int8_matmul(a, b, c, big)).trace(*operands).lower(
+        lowering_platforms=("cuda",))
+    assert "triton" in lowered.as_text()

@@ -36,13 +36,16 @@ _setting = threading.local()
 
 @dataclasses.dataclass(frozen=True)
 class Tiling:
-    """One Triton program computes a [block_m, block_n] tile of y, looping over K in block_k steps."""
+    """One Triton program computes a [block_m, block_n] tile of y, looping over K in block_k steps.
+    split_k > 1: each program covers K / split_k and XLA sums the split_k float32 partial tiles after;
+    more programs for a narrow N, without narrower tiles (each tile re-reads its rows of x)."""
 
     block_m: int
     block_n: int
     block_k: int
     num_warps: int = 4
     num_stages: int = 4
+    split_k: int = 1
 
 
 @contextlib.contextmanager
@@ -82,15 +85,19 @@ def default_tiling(m: int, k: int, n: int) -> Tiling | None:
     return Tiling(block_m, block_n, block_k)
 
 
-def _kernel(x_ref, w_ref, scale_ref, y_ref, *, block_k: int, k_steps: int):
-    # x_ref [block_m, K], w_ref [K, block_n] int8, scale_ref [block_n], y_ref [block_m, block_n]
+def _kernel(x_ref, w_ref, scale_ref, y_ref, *, block_k: int, k_steps: int, split: bool):
+    # x_ref [block_m, K / split_k], w_ref [K / split_k, block_n] int8, scale_ref [block_n],
+    # y_ref [block_m, block_n]; split: the split's float32 partial, scaled after XLA sums the splits
     def step(i, acc):
         x = x_ref[:, pl.ds(i * block_k, block_k)]
         w = w_ref[pl.ds(i * block_k, block_k), :].astype(x.dtype)  # widened in registers, not in memory
         return acc + jnp.dot(x, w, preferred_element_type=jnp.float32)
 
     acc = jax.lax.fori_loop(0, k_steps, step, jnp.zeros(y_ref.shape, jnp.float32))
-    y_ref[...] = (acc * scale_ref[...].astype(jnp.float32)[None, :]).astype(y_ref.dtype)
+    if split:
+        y_ref[...] = acc
+    else:
+        y_ref[...] = (acc * scale_ref[...].astype(jnp.float32)[None, :]).astype(y_ref.dtype)
 
 
 @functools.partial(jax.jit, static_argnames=("tiling", "interpret"))
@@ -101,8 +108,9 @@ def pallas_int8_matmul(x2d: jax.Array, kernel: jax.Array, scale: jax.Array, tili
     n = kernel.shape[1]
     if kernel.shape[0] != k or scale.shape != (n,):
         raise ValueError(f"int8 matmul shapes do not match: x {x2d.shape}, kernel {kernel.shape}, scale {scale.shape}")
-    if k % tiling.block_k or n % tiling.block_n:
-        raise ValueError(f"{tiling} does not tile K={k}, N={n}: block_k and block_n must divide them")
+    splits = tiling.split_k
+    if k % (tiling.block_k * splits) or n % tiling.block_n:
+        raise ValueError(f"{tiling} does not tile K={k}, N={n}: block_k x split_k must divide K, block_n N")
     padded_m = -(-m // tiling.block_m) * tiling.block_m
     x_padded = jnp.pad(x2d, ((0, padded_m - m), (0, 0))) if padded_m != m else x2d
     compiler_params = None
@@ -110,18 +118,27 @@ def pallas_int8_matmul(x2d: jax.Array, kernel: jax.Array, scale: jax.Array, tili
         from jax.experimental.pallas import triton as pl_triton
 
         compiler_params = pl_triton.CompilerParams(num_warps=tiling.num_warps, num_stages=tiling.num_stages)
+    k_split = k // splits
+    if splits == 1:
+        out_shape = jax.ShapeDtypeStruct((padded_m, n), x2d.dtype)
+        out_spec = pl.BlockSpec((tiling.block_m, tiling.block_n), lambda i, j, s: (i, j))
+    else:
+        out_shape = jax.ShapeDtypeStruct((splits, padded_m, n), jnp.float32)
+        out_spec = pl.BlockSpec((pl.squeezed, tiling.block_m, tiling.block_n), lambda i, j, s: (s, i, j))
     y = pl.pallas_call(
-        functools.partial(_kernel, block_k=tiling.block_k, k_steps=k // tiling.block_k),
-        out_shape=jax.ShapeDtypeStruct((padded_m, n), x2d.dtype),
-        grid=(padded_m // tiling.block_m, n // tiling.block_n),
-        in_specs=[pl.BlockSpec((tiling.block_m, k), lambda i, j: (i, 0)),
-                  pl.BlockSpec((k, tiling.block_n), lambda i, j: (0, j)),
-                  pl.BlockSpec((tiling.block_n,), lambda i, j: (j,))],
-        out_specs=pl.BlockSpec((tiling.block_m, tiling.block_n), lambda i, j: (i, j)),
+        functools.partial(_kernel, block_k=tiling.block_k, k_steps=k_split // tiling.block_k, split=splits > 1),
+        out_shape=out_shape,
+        grid=(padded_m // tiling.block_m, n // tiling.block_n, splits),
+        in_specs=[pl.BlockSpec((tiling.block_m, k_split), lambda i, j, s: (i, s)),
+                  pl.BlockSpec((k_split, tiling.block_n), lambda i, j, s: (s, j)),
+                  pl.BlockSpec((tiling.block_n,), lambda i, j, s: (j,))],
+        out_specs=out_spec,
         compiler_params=compiler_params,
         interpret=interpret,
         name="int8_matmul",
     )(x_padded, kernel, scale)
+    if splits > 1:  # one fusion: the sum over splits, the per-channel scale, the cast
+        y = (jnp.sum(y, axis=0) * scale[None, :]).astype(x2d.dtype)
     return y[:m] if padded_m != m else y
 
 
