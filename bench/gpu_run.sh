@@ -102,8 +102,11 @@ case "$part" in
         # (pallas: auto, so only weight-bound products, <= 256 rows, take the kernel; by default the LLM's
         # layers alone are int8, the only weight-bound GEMMs at batch 1)
         [ "$mode" = pallas ] && flags="--xla_gpu_enable_triton_gemm=false" && impl=auto && layers=${PROBE_INT8_LAYERS:-llm}
+        # (and, where `bash bench/gpu_run.sh int8-gemm` ran first in this call, its fastest tiling per shape)
+        tilings=""; [ "$mode" = pallas ] && grep '"int8 pallas"' "$OUT/int8_matmul.jsonl" 2>/dev/null | grep -q us_per_gemm \
+          && tilings="$OUT/int8_matmul.jsonl"
         XLA_FLAGS="$flags" timeout 150 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn --int8 \
-          --int8-matmul $impl --int8-layers $layers \
+          --int8-matmul $impl --int8-layers $layers ${tilings:+--int8-tilings $tilings} \
           --projections fused --pack-vectors "${PROBE_PACK:-no}" ${PROBE_CACHE:+--cache-instruction} --batches 1,8 --runs 50 \
           --profile "/root/prof_int8_$mode" --out "$OUT/latency_probe.jsonl" > "$OUT/latency_int8_$mode.log" 2>&1
         echo "latency-probe int8 $mode exit $?" >> "$OUT/status.txt"

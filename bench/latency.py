@@ -86,9 +86,10 @@ def random_bf16_params(model, model_config, prompt_len: int, text_len: int):
 def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attention_impl: str | None, out,
               int8: bool = False, profile: str | None = None, layouts: tuple[str, ...] = ("separate",),
               packings: tuple[bool, ...] = (False,), cache_instruction: bool = False, int8_matmul: str = "auto",
-              int8_layers: str = "all"):
+              int8_layers: str = "all", int8_tilings: str | None = None):
     """int8_matmul: the int8 GEMMs' implementation (svla_jax/models/int8_matmul.py: auto, xla, pallas);
-    int8_layers: which kernels become int8 (all: quantize.DEFAULT_PATTERN, llm: the LLM's layers only).
+    int8_layers: which kernels become int8 (all: quantize.DEFAULT_PATTERN, llm: the LLM's layers only);
+    int8_tilings: bench.int8_matmul's JSON lines, whose fastest Pallas tiling per kernel shape is used.
     cache_instruction: time the per-step call with the instruction encoded beforehand
     (SemanticVLA.encode_instruction: the text tower and FiLM layers, once per episode), not in the call.
     layouts: "separate" (q/k/v, gate/up as in the checkpoint) and/or "fused" (llama.fuse_projections),
@@ -110,13 +111,16 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
     print(f"[{name}] random bf16 weights in {init_seconds:.1f} s", file=sys.stderr, flush=True)
     from svla_jax.models import int8_matmul as int8_gemm
 
-    with int8_gemm.use(int8_matmul):  # (at trace time: every jit below lowers under it)
+    tilings = int8_gemm.best_tilings(int8_tilings) if int8_tilings else None
+    if tilings:
+        print(f"[{name}] int8 tilings from {int8_tilings}: {tilings}", file=sys.stderr, flush=True)
+    with int8_gemm.use(int8_matmul, tilings):  # (at trace time: every jit below lowers under it)
         _bench_layouts(name, model_config, params, batches, runs, prompt_len, config, out, int8, profile, layouts,
-                       packings, cache_instruction, int8_matmul, int8_layers, init_seconds)
+                       packings, cache_instruction, int8_matmul, int8_layers, tilings, init_seconds)
 
 
 def _bench_layouts(name, model_config, params, batches, runs, prompt_len, config, out, int8, profile, layouts,
-                   packings, cache_instruction, int8_matmul, int8_layers, init_seconds):
+                   packings, cache_instruction, int8_matmul, int8_layers, tilings, init_seconds):
     import jax
     import jax.numpy as jnp
 
@@ -169,7 +173,10 @@ def _bench_layouts(name, model_config, params, batches, runs, prompt_len, config
                            init_s=round(init_seconds, 1), attention_impl=model_config.attention_impl or "default",
                            sequence_multiple=model_config.token_multiple, weights="int8" if int8 else "bf16",
                            int8_matmul=int8_matmul if int8 else None,
-                           int8_layers=int8_layers if int8 else None, lora="merged", projections=layout,
+                           int8_layers=int8_layers if int8 else None,
+                           int8_tilings={f"{k}x{n}": [t.block_m, t.block_n, t.block_k, t.num_warps, t.num_stages,
+                                                      t.split_k] for (k, n), t in tilings.items()} if tilings else None,
+                           lora="merged", projections=layout,
                            vectors_packed=packed, weight_arrays=len(jax.tree.leaves(call_params)),
                            instruction_cached=cache_instruction, fresh_inputs_check=fresh,
                            xla_flags=os.environ.get("XLA_FLAGS", ""),
@@ -228,6 +235,8 @@ def main(argv=None):
     parser.add_argument("--int8-matmul", default="auto", choices=["auto", "xla", "pallas"],
                         help="with --int8: XLA's GEMM on the widened weights, or the Pallas kernel that reads the "
                         "int8 bytes (svla_jax/models/int8_matmul.py); auto: Pallas on a GPU")
+    parser.add_argument("--int8-tilings", help="with --int8: bench.int8_matmul's JSON lines; the fastest "
+                        "Pallas tiling per kernel shape (default: int8_matmul.default_tiling)")
     parser.add_argument("--int8-layers", default="all", choices=["all", "llm"],
                         help="with --int8: every block's kernels (towers, text tower, LLM) or the LLM's alone")
     parser.add_argument("--projections", default="separate",
@@ -252,7 +261,7 @@ def main(argv=None):
         for name in names:
             bench_jax(name, batches, args.runs, args.prompt_len, args.attention_impl, args.out, args.int8,
                       args.profile, layouts, PACKINGS[args.pack_vectors], args.cache_instruction, args.int8_matmul,
-                      args.int8_layers)
+                      args.int8_layers, args.int8_tilings)
         return
     if args.part == "torch":
         for name in names:
@@ -264,6 +273,7 @@ def main(argv=None):
     common += ["--out", args.out] if args.out else []
     jax_args = ["--attention-impl", args.attention_impl] if args.attention_impl else []
     jax_args += ["--int8", "--int8-matmul", args.int8_matmul, "--int8-layers", args.int8_layers] if args.int8 else []
+    jax_args += ["--int8-tilings", args.int8_tilings] if args.int8 and args.int8_tilings else []
     jax_args += ["--projections", args.projections, "--pack-vectors", args.pack_vectors]
     jax_args += ["--cache-instruction"] if args.cache_instruction else []
     jax_args += ["--profile", args.profile] if args.profile else []

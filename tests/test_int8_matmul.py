@@ -1,5 +1,7 @@
 """The Pallas int8 GEMM (Pallas's interpreter on CPU) against a float64 NumPy product, its tilings and
 its implementation switch."""
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -110,3 +112,22 @@ def test_split_k_matches_numpy_and_lowers():
     lowered = jax.jit(lambda a, b, c: gemm.pallas_int8_matmul(a, b, c, big)).trace(*operands).lower(
         lowering_platforms=("cuda",))
     assert "triton" in lowered.as_text()
+
+
+def test_best_tilings_from_benchmark_lines(tmp_path):
+    lines = [dict(variant="int8 pallas", rows=128, k=4096, n=4096, us_per_gemm=9.0, tiling="auto 128x32x128x4x4x1"),
+             dict(variant="int8 pallas", rows=128, k=4096, n=4096, us_per_gemm=7.5, tiling="128x128x64x8x3x2"),
+             dict(variant="int8 pallas", rows=128, k=4096, n=4096, tiling="128x256x64", error="OutOfResources"),
+             dict(variant="int8 xla", rows=128, k=4096, n=4096, us_per_gemm=1.0),
+             dict(variant="int8 pallas", rows=1024, k=4096, n=4096, us_per_gemm=1.0, tiling="128x64x128")]
+    path = tmp_path / "int8.jsonl"
+    path.write_text("".join(json.dumps(line) + "\n" for line in lines))
+    best = gemm.best_tilings(str(path), rows=128)
+    assert best == {(4096, 4096): gemm.Tiling(128, 128, 64, 8, 3, 2)}
+    with pytest.raises(ValueError, match="bench.int8_matmul --rows 8"):
+        gemm.best_tilings(str(path), rows=8)
+    # a per-shape table under use(): the listed shape takes its tiling, others default_tiling
+    x, kernel, scale, reference = _operands(8, 64, 32)
+    with gemm.use("pallas", {(64, 32): gemm.Tiling(16, 16, 32, split_k=2)}):
+        y = gemm.int8_matmul(x, kernel, scale)
+    assert np.abs(np.asarray(y, np.float64) - reference).max() / np.abs(reference).max() < 8e-3

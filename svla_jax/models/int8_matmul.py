@@ -22,7 +22,9 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
+import json
 import threading
+from typing import Mapping
 
 import jax
 import jax.numpy as jnp
@@ -49,8 +51,10 @@ class Tiling:
 
 
 @contextlib.contextmanager
-def use(implementation: str, tiling: Tiling | None = None):
-    """Trace-time default for int8_matmul calls that pass no implementation (see the module docstring)."""
+def use(implementation: str, tiling: "Tiling | Mapping[tuple[int, int], Tiling] | None" = None):
+    """Trace-time default for int8_matmul calls that pass no implementation (see the module docstring).
+    tiling: one Tiling for every kernel, or {(K, N): Tiling} per kernel shape (e.g. best_tilings' result;
+    shapes not in it take default_tiling)."""
     _check(implementation)
     previous = getattr(_setting, "value", ("auto", None))
     _setting.value = (implementation, tiling)
@@ -147,6 +151,24 @@ def xla_int8_matmul(x: jax.Array, kernel: jax.Array, scale: jax.Array) -> jax.Ar
     return y * scale.astype(x.dtype)
 
 
+def best_tilings(records_path: str, rows: int | None = None) -> dict[tuple[int, int], Tiling]:
+    """{(K, N): the fastest Tiling} from bench.int8_matmul's JSON lines (those at `rows` rows, if given)."""
+    best: dict[tuple[int, int], tuple[float, Tiling]] = {}
+    with open(records_path) as lines:
+        for line in lines:
+            record = json.loads(line)
+            if record.get("variant") != "int8 pallas" or "us_per_gemm" not in record or rows not in (None, record["rows"]):
+                continue
+            fields = [int(part) for part in record["tiling"].removeprefix("auto ").split("x")]
+            key = (record["k"], record["n"])
+            if key not in best or record["us_per_gemm"] < best[key][0]:
+                best[key] = (record["us_per_gemm"], Tiling(*fields))
+    if not best:
+        raise ValueError(f"{records_path} has no timed 'int8 pallas' lines at {rows or 'any'} rows: run "
+                         f"python -m bench.int8_matmul --rows {rows or 128} --out {records_path} first")
+    return {key: tiling for key, (_, tiling) in best.items()}
+
+
 def resolve_implementation(implementation: str, rows: int, kernel_shape: tuple[int, int],
                            tiling: Tiling | None = None, backend: str | None = None) -> str:
     """'auto' -> 'pallas' on a GPU for a weight-bound product (<= WEIGHT_BOUND_ROWS rows) the kernel tiles,
@@ -163,6 +185,8 @@ def int8_matmul(x: jax.Array, kernel: jax.Array, scale: jax.Array, implementatio
     """x [..., K], kernel [K, N] int8, scale [N] -> [..., N] in x's dtype (see the module docstring)."""
     default_impl, default_tiling_ = getattr(_setting, "value", ("auto", None))
     implementation = implementation or default_impl
+    if isinstance(default_tiling_, Mapping):
+        default_tiling_ = default_tiling_.get(tuple(kernel.shape))
     tiling = tiling or default_tiling_
     implementation = resolve_implementation(implementation, x.size // x.shape[-1], kernel.shape, tiling)
     if implementation == "xla":
