@@ -52,9 +52,11 @@ def parse(argv: list[str]):
                    help="the simulator's constraint-row buffer per world (likewise)")
     p.add_argument("--sim-cache", help="scene cache directory (default $SVLA_SIM_CACHE or ~/.cache/svla_jax/sim)")
     p.add_argument("--out", help="output directory (default <checkpoint>/eval)")
-    p.add_argument("--weights", choices=("inference", "trained"), default="inference",
+    p.add_argument("--weights", choices=("inference", "int8", "trained"), default="inference",
                    help="inference: LoRA merged into the base weights and the LLM's q/k/v, gate/up fused "
-                   "(the same policy, fewer matmuls); trained: the checkpoint's layout as it is")
+                   "(the same policy, fewer matmuls); int8: that, with the LLM's layer kernels in weight-only "
+                   "int8 (an approximation: compare its success rate with inference's); trained: the "
+                   "checkpoint's layout as it is")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(rest), overrides
 
@@ -175,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
         trial_ids = _worker_slice(args.worker, args.trials) if args.worker else range(args.trials)
         try:
             policy = load_policy(args.checkpoint, config=args.config, assets=args.assets, overrides=overrides,
-                                 inference_layout=args.weights == "inference")
+                                 inference_layout=args.weights != "trained", int8=args.weights == "int8")
         except (ValueError, ConfigError, PolicyLoadError, FileNotFoundError) as error:
             print(f"error: {error}", file=sys.stderr)
             return 2

@@ -10,7 +10,9 @@ only weights, so it needs `config` (the variant it was ported for) and `assets` 
 dataset_statistics.json and the two tokenizer directories, e.g. the assets/ of any run on the same data).
 Config overrides (`model.dtype=bfloat16`, `model.attention_impl=cudnn`) apply to the model that runs.
 The policy runs in the inference layout (adapters merged, LLM projections fused: svla_jax/models/deploy.py)
-unless `inference_layout=False` (`python -m eval.main --weights trained`).
+unless `inference_layout=False` (`python -m eval.main --weights trained`). `int8=True` (`--weights int8`)
+also stores the LLM's layer kernels as weight-only int8 (svla_jax/models/quantize.py: half the bytes a
+batch-1 step reads, GEMMs in svla_jax/models/int8_matmul.py).
 """
 from __future__ import annotations
 
@@ -90,7 +92,7 @@ def _config_from_json(path: pathlib.Path) -> ml_collections.ConfigDict:
 
 
 def load_policy(checkpoint: str | pathlib.Path, *, config: str | None = None, assets: str | None = None,
-                overrides: Iterable[str] = (), inference_layout: bool = True) -> LoadedPolicy:
+                overrides: Iterable[str] = (), inference_layout: bool = True, int8: bool = False) -> LoadedPolicy:
     """See the module docstring. Errors name the path and what is missing. `inference_layout` merges the
     LoRA adapters and fuses the LLM's projections (svla_jax/models/deploy.py); False keeps the
     checkpoint's layout."""
@@ -124,6 +126,13 @@ def load_policy(checkpoint: str | pathlib.Path, *, config: str | None = None, as
         from svla_jax.models.deploy import to_inference
 
         model_config, params = to_inference(model_config, params)
+    if int8:
+        if not inference_layout:
+            raise PolicyLoadError("int8 weights need the inference layout (adapters merged): drop "
+                                  "inference_layout=False")
+        from svla_jax.models.quantize import LLM_PATTERN, quantize_int8
+
+        params = quantize_int8(params, LLM_PATTERN)
     statistics = load_statistics(assets_dir)
     if not all((assets_dir / name).is_dir() for name in ("llm_tokenizer", "text_tokenizer")):
         raise PolicyLoadError(f"{assets_dir} lacks llm_tokenizer/ or text_tokenizer/ (saved with every training "

@@ -177,6 +177,28 @@ def test_the_inference_layout_acts_as_the_trained_one(run_dir):
     np.testing.assert_allclose(np.asarray(ours), np.asarray(reference), atol=1e-5)
 
 
+def test_int8_weights_act_close_to_the_inference_layout(run_dir):
+    # --weights int8: the LLM's layer kernels int8 (per-channel scales), everything else as deployed
+    import flax.traverse_util as traverse_util
+    import jax
+    import jax.numpy as jnp
+
+    from eval.policy_loading import PolicyLoadError, load_policy
+    from svla_jax.models import example_batch
+
+    deployed, int8 = load_policy(run_dir), load_policy(run_dir, int8=True)
+    kinds = {"/".join(p): v.dtype for p, v in traverse_util.flatten_dict(int8.params).items()}
+    assert kinds["llm/layers_0/self_attn/qkv_proj/kernel"] == jnp.int8
+    assert all(v != jnp.int8 for p, v in kinds.items() if not p.startswith("llm/layers_"))
+    batch = example_batch(deployed.model_config, 3, deployed.config.prompt_len, deployed.config.text_len,
+                          key=jax.random.PRNGKey(5))
+    forward = jax.jit(lambda p, b: deployed.model.apply({"params": p}, b))
+    error = np.abs(np.asarray(forward(int8.params, batch)) - np.asarray(forward(deployed.params, batch)))
+    assert 0 < error.mean() < 2e-2 and error.max() < 1e-1, (error.mean(), error.max())
+    with pytest.raises(PolicyLoadError, match="inference layout"):
+        load_policy(run_dir, inference_layout=False, int8=True)
+
+
 def test_a_corrupt_checkpoint_is_named(run_dir, tmp_path, capsys):
     import shutil
 
