@@ -1,9 +1,10 @@
 """Weight-only int8 matmul: y = (x @ int8 kernel) * scale, with the int8 -> bf16 widening inside the GEMM.
 
 At batch 1 a forward is bound by reading its weights, so int8 weights only help if the GEMM reads the
-int8 bytes themselves. XLA widens an int8 operand to bf16 by a fusion of its own wherever it hands
-the product to cuBLAS, which reads the weights twice. The Pallas (Triton) kernel here loads an int8
-tile, widens it in registers and multiplies it on the tensor cores, so each weight byte is read once.
+int8 bytes themselves. With XLA's own GEMMs the int8 policy ran slower than bf16 (22.1 against 19.2 ms
+at batch 1 on an H100, docs/BENCHMARKS.md), as if the weights were widened to bf16 in memory before
+each product. The Pallas (Triton) kernel here loads an int8 tile, widens it in registers and
+multiplies it on the tensor cores, so each weight byte is read from memory once.
 
     int8_matmul(x [..., K] bf16, kernel [K, N] int8, scale [N] f32) -> [..., N] in x's dtype
 
@@ -51,7 +52,7 @@ class Tiling:
 
 
 @contextlib.contextmanager
-def use(implementation: str, tiling: "Tiling | Mapping[tuple[int, int], Tiling] | None" = None):
+def use(implementation: str, tiling: Tiling | Mapping[tuple[int, int], Tiling] | None = None):
     """Trace-time default for int8_matmul calls that pass no implementation (see the module docstring).
     tiling: one Tiling for every kernel, or {(K, N): Tiling} per kernel shape (e.g. best_tilings' result;
     shapes not in it take default_tiling)."""
