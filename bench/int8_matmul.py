@@ -28,7 +28,7 @@ def main(argv=None) -> int:
     parser.add_argument("--runs", type=int, default=30)
     parser.add_argument("--repeat", type=int, default=8, help="GEMMs per timed call")
     parser.add_argument("--shapes", default=",".join(LLM_SHAPES))
-    parser.add_argument("--tilings", default="auto,128x64x128,128x128x128x8x3,128x32x128,128x256x64x8x3,128x128x64x8x3x2,128x256x64x8x3x2",
+    parser.add_argument("--tilings", default="auto,128x64x128,128x128x128x8x3,128x256x64x8x3,128x128x64x8x3x2",
                         help="Pallas tilings block_m x block_n x block_k[xwarps[xstages[xsplit_k]]]; 'auto' = "
                         "default_tiling")
     parser.add_argument("--out")
