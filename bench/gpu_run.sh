@@ -117,7 +117,9 @@ case "$part" in
     fi
     ;;
   int8-gemm)  # the LLM's four batch-1 GEMMs: bf16, int8 widened by XLA, int8 in the Pallas kernel over tilings
-    timeout 240 python -m bench.int8_matmul --rows 128 --out "$OUT/int8_matmul.jsonl" > "$OUT/int8_matmul.log" 2>&1
+    # (INT8_GEMM_ARGS: e.g. "--tilings auto,128x128x64x8x3x2 --runs 20" for a shorter sweep)
+    timeout 240 python -m bench.int8_matmul --rows 128 ${INT8_GEMM_ARGS:-} --out "$OUT/int8_matmul.jsonl" \
+      > "$OUT/int8_matmul.log" 2>&1
     echo "int8-gemm exit $?" >> "$OUT/status.txt"
     ;;
   train)  # 0.8: leaves room for a sim-warm process started beside it (on an 80 GB H100 alone: TRAIN_MEM_FRACTION=0.95)
