@@ -234,7 +234,8 @@ def main(argv=None):
     parser.add_argument("--int8", action="store_true", help="weight-only int8 (reports its action error vs bf16)")
     parser.add_argument("--int8-matmul", default="auto", choices=["auto", "xla", "pallas"],
                         help="with --int8: XLA's GEMM on the widened weights, or the Pallas kernel that reads the "
-                        "int8 bytes (svla_jax/models/int8_matmul.py); auto: Pallas on a GPU")
+                        "int8 bytes (svla_jax/models/int8_matmul.py); auto: Pallas on a GPU for "
+                        "weight-bound products (<= 256 rows)")
     parser.add_argument("--int8-tilings", help="with --int8: bench.int8_matmul's JSON lines; the fastest "
                         "Pallas tiling per kernel shape (default: int8_matmul.default_tiling)")
     parser.add_argument("--int8-layers", default="all", choices=["all", "llm"],

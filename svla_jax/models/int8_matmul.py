@@ -12,10 +12,11 @@ multiplies it on the tensor cores, so each weight byte is read from memory once.
 GPU, or Pallas's interpreter elsewhere), 'auto' (pallas on a GPU where the product is weight-bound, at
 most WEIGHT_BOUND_ROWS rows, and the kernel tiles the shape; else xla: with more rows the GEMM is
 compute-bound, where cuBLAS is the faster kernel and int8 bytes save little).
-`use(...)` sets the default for the code traced under it, as jax.default_matmul_precision does, so a
-whole model can be switched without threading a flag through every Dense:
+Calls that name no implementation take DEFAULT_IMPLEMENTATION ('xla', see there). `use(...)` sets the
+default for the code traced under it, as jax.default_matmul_precision does, so a whole model can be
+switched without threading a flag through every Dense:
 
-    with int8_matmul.use("xla"):
+    with int8_matmul.use("auto"):
         compiled = jax.jit(forward).lower(params, batch).compile()
 """
 from __future__ import annotations
@@ -32,6 +33,10 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
 IMPLEMENTATIONS = ("auto", "xla", "pallas")
+# Outside use(...): XLA's path, until the Pallas kernel has been compiled and timed on a GPU (so far it
+# is checked on the CPU only: Pallas's interpreter and the lowering to Triton IR; docs/BENCHMARKS.md).
+# bench.latency --int8-matmul auto|pallas and use("auto") opt in.
+DEFAULT_IMPLEMENTATION = "xla"
 # 2 x rows FLOPs per int8 weight byte: at 256 rows that is the H100's bf16 ridge (989 TFLOP/s over 3.35 TB/s)
 WEIGHT_BOUND_ROWS = 256
 _setting = threading.local()
@@ -57,7 +62,7 @@ def use(implementation: str, tiling: Tiling | Mapping[tuple[int, int], Tiling] |
     tiling: one Tiling for every kernel, or {(K, N): Tiling} per kernel shape (e.g. best_tilings' result;
     shapes not in it take default_tiling)."""
     _check(implementation)
-    previous = getattr(_setting, "value", ("auto", None))
+    previous = getattr(_setting, "value", (DEFAULT_IMPLEMENTATION, None))
     _setting.value = (implementation, tiling)
     try:
         yield
@@ -184,7 +189,7 @@ def resolve_implementation(implementation: str, rows: int, kernel_shape: tuple[i
 def int8_matmul(x: jax.Array, kernel: jax.Array, scale: jax.Array, implementation: str | None = None,
                 tiling: Tiling | None = None) -> jax.Array:
     """x [..., K], kernel [K, N] int8, scale [N] -> [..., N] in x's dtype (see the module docstring)."""
-    default_impl, default_tiling_ = getattr(_setting, "value", ("auto", None))
+    default_impl, default_tiling_ = getattr(_setting, "value", (DEFAULT_IMPLEMENTATION, None))
     implementation = implementation or default_impl
     if isinstance(default_tiling_, Mapping):
         default_tiling_ = default_tiling_.get(tuple(kernel.shape))
