@@ -52,13 +52,13 @@ def main(argv=None) -> int:
 
     def timed(fn, *operands):
         compiled = jax.jit(fn).lower(*operands).compile()
-        result = jax.block_until_ready(compiled(*operands))
+        jax.block_until_ready(compiled(*operands))
         times = []
         for _ in range(args.runs):
             start = time.perf_counter()
             jax.block_until_ready(compiled(*operands))
             times.append(time.perf_counter() - start)
-        return float(np.median(times)) / args.repeat * 1e6, result
+        return float(np.median(times)) / args.repeat * 1e6
 
     def chain(matmul):
         # y_{i+1} = x + 1e-3 * y_i[:, :K] keeps each GEMM's input dependent on the last (K <= N here, or tiled)
@@ -89,10 +89,10 @@ def main(argv=None) -> int:
             emit(dict(base, variant=variant, us_per_gemm=round(us, 2), weight_gb_per_s=round(weight_bytes / us / 1e3, 1),
                       rel_error=error, **extra))
 
-        us, _ = timed(chain(lambda a, b: jnp.dot(a, b)), x, w16)
+        us = timed(chain(lambda a, b: jnp.dot(a, b)), x, w16)
         record("bf16 xla", us, w16.size * 2)
         one = lambda impl, tiling=None: jax.jit(lambda a, b, c: int8_matmul(a, b, c, impl, tiling))(x, w8, scale)
-        us, _ = timed(chain(lambda a, b, c: int8_matmul(a, b, c, "xla")), x, w8, scale)
+        us = timed(chain(lambda a, b, c: int8_matmul(a, b, c, "xla")), x, w8, scale)
         record("int8 xla", us, w8.size, one("xla"))
         for spec in args.tilings.split(","):
             if spec == "auto":
@@ -103,7 +103,7 @@ def main(argv=None) -> int:
             if tiling is None or k % (tiling.block_k * tiling.split_k) or n % tiling.block_n:
                 continue
             try:
-                us, _ = timed(chain(lambda a, b, c, t=tiling: int8_matmul(a, b, c, "pallas", t)), x, w8, scale)
+                us = timed(chain(lambda a, b, c, t=tiling: int8_matmul(a, b, c, "pallas", t)), x, w8, scale)
                 record("int8 pallas", us, w8.size, one("pallas", tiling), tiling=spec if spec != "auto" else
                        f"auto {tiling.block_m}x{tiling.block_n}x{tiling.block_k}x{tiling.num_warps}x{tiling.num_stages}"
                        f"x{tiling.split_k}")

@@ -86,18 +86,22 @@ def random_bf16_params(model, model_config, prompt_len: int, text_len: int):
 def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attention_impl: str | None, out,
               int8: bool = False, profile: str | None = None, layouts: tuple[str, ...] = ("separate",),
               packings: tuple[bool, ...] = (False,), cache_instruction: bool = False, int8_matmul: str = "auto",
-              int8_layers: str = "all", int8_tilings: str | None = None):
-    """int8_matmul: the int8 GEMMs' implementation (svla_jax/models/int8_matmul.py: auto, xla, pallas);
-    int8_layers: which kernels become int8 (all: quantize.DEFAULT_PATTERN, llm: the LLM's layers only);
-    int8_tilings: bench.int8_matmul's JSON lines, whose fastest Pallas tiling per kernel shape is used.
+              int8_layers: str = "all", tilings: dict | None = None):
+    """Call it under int8_matmul.use(int8_matmul, tilings) (as main does): int8_matmul and tilings are
+    recorded here, the GEMMs take them at trace time. int8_layers: which kernels become int8 (all:
+    quantize.DEFAULT_PATTERN, llm: the LLM's layers only).
     cache_instruction: time the per-step call with the instruction encoded beforehand
     (SemanticVLA.encode_instruction: the text tower and FiLM layers, once per episode), not in the call.
     layouts: "separate" (q/k/v, gate/up as in the checkpoint) and/or "fused" (llama.fuse_projections),
     measured back to back on the same weights; packings: each layout with its weight arrays as they are
     (False) and/or with the 0-/1-D ones packed into one array per dtype (True: deploy.pack_vectors)."""
+    import jax
+    import jax.numpy as jnp
+
     sys.path.insert(0, ROOT)
     from svla_jax.config_loader import load_config
-    from svla_jax.models import SemanticVLA, SemanticVLAConfig
+    from svla_jax.models import SemanticVLA, SemanticVLAConfig, example_batch
+    from svla_jax.models.deploy import pack_vectors, to_inference
 
     overrides = ["model.dtype=bfloat16", f"prompt_len={prompt_len}"]
     if attention_impl:
@@ -109,24 +113,6 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
     params = random_bf16_params(model, model_config, prompt_len, config.text_len)
     init_seconds = time.time() - start
     print(f"[{name}] random bf16 weights in {init_seconds:.1f} s", file=sys.stderr, flush=True)
-    from svla_jax.models import int8_matmul as int8_gemm
-
-    tilings = int8_gemm.best_tilings(int8_tilings) if int8_tilings else None
-    if tilings:
-        print(f"[{name}] int8 tilings from {int8_tilings}: {tilings}", file=sys.stderr, flush=True)
-    with int8_gemm.use(int8_matmul, tilings):  # (at trace time: every jit below lowers under it)
-        _bench_layouts(name, model_config, params, batches, runs, prompt_len, config, out, int8, profile, layouts,
-                       packings, cache_instruction, int8_matmul, int8_layers, tilings, init_seconds)
-
-
-def _bench_layouts(name, model_config, params, batches, runs, prompt_len, config, out, int8, profile, layouts,
-                   packings, cache_instruction, int8_matmul, int8_layers, tilings, init_seconds):
-    import jax
-    import jax.numpy as jnp
-
-    from svla_jax.models import SemanticVLA, example_batch
-    from svla_jax.models.deploy import pack_vectors, to_inference
-
     # Inference runs with the LoRA adapters merged into the base weights (as OFT deploys): one matmul per
     # linear layer instead of three, and the PyTorch reference has no adapters either.
     for layout in layouts:  # "separate" merges the adapters; "fused" then also fuses (the previous layout freed)
@@ -259,10 +245,17 @@ def main(argv=None):
     if layouts not in (("separate",), ("fused",), ("separate", "fused")):
         parser.error(f"--projections {args.projections!r}: use separate, fused or separate,fused")
     if args.part == "jax":
-        for name in names:
-            bench_jax(name, batches, args.runs, args.prompt_len, args.attention_impl, args.out, args.int8,
-                      args.profile, layouts, PACKINGS[args.pack_vectors], args.cache_instruction, args.int8_matmul,
-                      args.int8_layers, args.int8_tilings)
+        sys.path.insert(0, ROOT)
+        from svla_jax.models import int8_matmul as int8_gemm
+
+        tilings = int8_gemm.best_tilings(args.int8_tilings) if args.int8 and args.int8_tilings else None
+        if tilings:
+            print(f"int8 tilings from {args.int8_tilings}: {tilings}", file=sys.stderr, flush=True)
+        with int8_gemm.use(args.int8_matmul, tilings):  # at trace time: every jit of bench_jax lowers under it
+            for name in names:
+                bench_jax(name, batches, args.runs, args.prompt_len, args.attention_impl, args.out, args.int8,
+                          args.profile, layouts, PACKINGS[args.pack_vectors], args.cache_instruction,
+                          args.int8_matmul, args.int8_layers, tilings)
         return
     if args.part == "torch":
         for name in names:

@@ -62,12 +62,16 @@ def use(implementation: str, tiling: Tiling | Mapping[tuple[int, int], Tiling] |
     tiling: one Tiling for every kernel, or {(K, N): Tiling} per kernel shape (e.g. best_tilings' result;
     shapes not in it take default_tiling)."""
     _check(implementation)
-    previous = getattr(_setting, "value", (DEFAULT_IMPLEMENTATION, None))
+    previous = _current()
     _setting.value = (implementation, tiling)
     try:
         yield
     finally:
         _setting.value = previous
+
+
+def _current() -> tuple[str, Tiling | Mapping[tuple[int, int], Tiling] | None]:
+    return getattr(_setting, "value", (DEFAULT_IMPLEMENTATION, None))
 
 
 def _check(implementation: str) -> None:
@@ -189,7 +193,7 @@ def resolve_implementation(implementation: str, rows: int, kernel_shape: tuple[i
 def int8_matmul(x: jax.Array, kernel: jax.Array, scale: jax.Array, implementation: str | None = None,
                 tiling: Tiling | None = None) -> jax.Array:
     """x [..., K], kernel [K, N] int8, scale [N] -> [..., N] in x's dtype (see the module docstring)."""
-    default_impl, default_tiling_ = getattr(_setting, "value", (DEFAULT_IMPLEMENTATION, None))
+    default_impl, default_tiling_ = _current()
     implementation = implementation or default_impl
     if isinstance(default_tiling_, Mapping):
         default_tiling_ = default_tiling_.get(tuple(kernel.shape))
