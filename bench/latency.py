@@ -21,6 +21,7 @@ import statistics
 import subprocess
 import sys
 import time
+from collections.abc import Mapping
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -85,11 +86,11 @@ def random_bf16_params(model, model_config, prompt_len: int, text_len: int):
 
 def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attention_impl: str | None, out,
               int8: bool = False, profile: str | None = None, layouts: tuple[str, ...] = ("separate",),
-              packings: tuple[bool, ...] = (False,), cache_instruction: bool = False, int8_matmul: str = "auto",
-              int8_layers: str = "all", tilings: dict | None = None):
-    """Call it under int8_matmul.use(int8_matmul, tilings) (as main does): int8_matmul and tilings are
-    recorded here, the GEMMs take them at trace time. int8_layers: which kernels become int8 (all:
-    quantize.DEFAULT_PATTERN, llm: the LLM's layers only).
+              packings: tuple[bool, ...] = (False,), cache_instruction: bool = False,
+              int8_layers: str = "all"):
+    """int8: the int8 GEMMs take int8_matmul's setting at trace time (main calls this under
+    int8_matmul.use(--int8-matmul, tilings)); the JSON line records that setting. int8_layers: which
+    kernels become int8 (all: quantize.DEFAULT_PATTERN, llm: the LLM's layers only).
     cache_instruction: time the per-step call with the instruction encoded beforehand
     (SemanticVLA.encode_instruction: the text tower and FiLM layers, once per episode), not in the call.
     layouts: "separate" (q/k/v, gate/up as in the checkpoint) and/or "fused" (llama.fuse_projections),
@@ -101,6 +102,7 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
     sys.path.insert(0, ROOT)
     from svla_jax.config_loader import load_config
     from svla_jax.models import SemanticVLA, SemanticVLAConfig, example_batch
+    from svla_jax.models import int8_matmul as int8_gemm
     from svla_jax.models.deploy import pack_vectors, to_inference
 
     overrides = ["model.dtype=bfloat16", f"prompt_len={prompt_len}"]
@@ -113,6 +115,10 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
     params = random_bf16_params(model, model_config, prompt_len, config.text_len)
     init_seconds = time.time() - start
     print(f"[{name}] random bf16 weights in {init_seconds:.1f} s", file=sys.stderr, flush=True)
+    int8_impl, tiling = int8_gemm.current()  # what the int8 GEMMs below will be traced with
+    as_list = lambda t: [t.block_m, t.block_n, t.block_k, t.num_warps, t.num_stages, t.split_k]
+    int8_tilings = ({f"{k}x{n}": as_list(t) for (k, n), t in tiling.items()} if isinstance(tiling, Mapping)
+                    else as_list(tiling) if tiling else None)
     # Inference runs with the LoRA adapters merged into the base weights (as OFT deploys): one matmul per
     # linear layer instead of three, and the PyTorch reference has no adapters either.
     for layout in layouts:  # "separate" merges the adapters; "fused" then also fuses (the previous layout freed)
@@ -158,10 +164,9 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
                            llm_seq_len=model_config.seq_len(prompt_len), compile_s=round(compile_seconds, 1),
                            init_s=round(init_seconds, 1), attention_impl=model_config.attention_impl or "default",
                            sequence_multiple=model_config.token_multiple, weights="int8" if int8 else "bf16",
-                           int8_matmul=int8_matmul if int8 else None,
+                           int8_matmul=int8_impl if int8 else None,
                            int8_layers=int8_layers if int8 else None,
-                           int8_tilings={f"{k}x{n}": [t.block_m, t.block_n, t.block_k, t.num_warps, t.num_stages,
-                                                      t.split_k] for (k, n), t in tilings.items()} if tilings else None,
+                           int8_tilings=int8_tilings if int8 else None,
                            lora="merged", projections=layout,
                            vectors_packed=packed, weight_arrays=len(jax.tree.leaves(call_params)),
                            instruction_cached=cache_instruction, fresh_inputs_check=fresh,
@@ -255,7 +260,7 @@ def main(argv=None):
             for name in names:
                 bench_jax(name, batches, args.runs, args.prompt_len, args.attention_impl, args.out, args.int8,
                           args.profile, layouts, PACKINGS[args.pack_vectors], args.cache_instruction,
-                          args.int8_matmul, args.int8_layers, tilings)
+                          args.int8_layers)
         return
     if args.part == "torch":
         for name in names:

@@ -61,3 +61,19 @@ def test_latency_bench_times_a_cached_instruction(tmp_path):
                       layouts=("fused",), packings=(True,), cache_instruction=True)
     [line] = [json.loads(line) for line in out.read_text().splitlines()]
     assert line["instruction_cached"] and line["vectors_packed"] and line["latency_ms"] > 0
+
+
+def test_latency_bench_records_the_int8_gemm_setting_in_effect(tmp_path):
+    from bench import latency
+    from svla_jax.models import int8_matmul
+
+    out = tmp_path / "latency.jsonl"
+    run = lambda: latency.bench_jax("semanticvla:tiny", [1], runs=1, prompt_len=8, attention_impl=None,
+                                    out=str(out), int8=True, layouts=("fused",), int8_layers="llm")
+    run()  # outside use(): the module's default, no tiling
+    with int8_matmul.use("pallas", {(64, 192): int8_matmul.Tiling(16, 64, 32, split_k=2)}):
+        run()
+    default, chosen = [json.loads(line) for line in out.read_text().splitlines()]
+    assert (default["int8_matmul"], default["int8_tilings"]) == (int8_matmul.DEFAULT_IMPLEMENTATION, None)
+    assert chosen["int8_matmul"] == "pallas" and chosen["int8_tilings"] == {"64x192": [16, 64, 32, 4, 4, 2]}
+    assert chosen["int8_layers"] == "llm" and chosen["latency_ms"] > 0

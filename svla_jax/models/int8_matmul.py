@@ -62,7 +62,7 @@ def use(implementation: str, tiling: Tiling | Mapping[tuple[int, int], Tiling] |
     tiling: one Tiling for every kernel, or {(K, N): Tiling} per kernel shape (e.g. best_tilings' result;
     shapes not in it take default_tiling)."""
     _check(implementation)
-    previous = _current()
+    previous = current()
     _setting.value = (implementation, tiling)
     try:
         yield
@@ -70,7 +70,9 @@ def use(implementation: str, tiling: Tiling | Mapping[tuple[int, int], Tiling] |
         _setting.value = previous
 
 
-def _current() -> tuple[str, Tiling | Mapping[tuple[int, int], Tiling] | None]:
+def current() -> tuple[str, Tiling | Mapping[tuple[int, int], Tiling] | None]:
+    """(implementation, tiling) that int8 GEMMs traced now take when they name none: use()'s, else
+    (DEFAULT_IMPLEMENTATION, None)."""
     return getattr(_setting, "value", (DEFAULT_IMPLEMENTATION, None))
 
 
@@ -193,7 +195,7 @@ def resolve_implementation(implementation: str, rows: int, kernel_shape: tuple[i
 def int8_matmul(x: jax.Array, kernel: jax.Array, scale: jax.Array, implementation: str | None = None,
                 tiling: Tiling | None = None) -> jax.Array:
     """x [..., K], kernel [K, N] int8, scale [N] -> [..., N] in x's dtype (see the module docstring)."""
-    default_impl, default_tiling_ = _current()
+    default_impl, default_tiling_ = current()
     implementation = implementation or default_impl
     if isinstance(default_tiling_, Mapping):
         default_tiling_ = default_tiling_.get(tuple(kernel.shape))
