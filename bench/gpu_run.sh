@@ -147,6 +147,14 @@ case "$part" in
       echo "train_step baseline exit $?" >> "$OUT/status.txt"
       cp /root/train_out_base/summary.json "$OUT/train_summary_base.json"
     fi
+    # LORA_BASELINE=1: the cuDNN step once more with LoRA's backward left to autodiff (model.lora.backward=autodiff,
+    # the transpose + convert per adapter gradient that lora.low_rank_update removes), same machine (~230 s)
+    if [ -n "${LORA_BASELINE:-}" ]; then
+      timeout 280 python -m bench.train_step --which jax_cudnn --lora-backward autodiff --batch 16 \
+        --steps 10 --timeout 270 --out /root/train_out_lora > "$OUT/train_step_lora_autodiff.log" 2>&1
+      echo "train_step lora autodiff exit $?" >> "$OUT/status.txt"
+      cp /root/train_out_lora/summary.json "$OUT/train_summary_lora_autodiff.json"
+    fi
     for which in jax_cudnn jax jax_llm; do flat_trace "/root/prof_train/$which" "$OUT/train_$which.xplane.pb"; done
     ;;
   sim-warm)  # compile MJX-warp's kernels (~250 s on a fresh machine, CPU-bound) into ~/.cache/warp in the

@@ -48,7 +48,7 @@ PEAK_BF16_FLOPS = {"H100": 989.4e12, "H200": 989.4e12, "A100": 312e12}  # dense,
 
 
 def model_config(tiny: bool, remat: bool = False, attention_impl: str | None = None,
-                 sequence_multiple: int | None = None):
+                 sequence_multiple: int | None = None, lora_backward: str = "explicit"):
     from svla_jax.models.llama import llama2_7b
     from svla_jax.models.lora import LoRAConfig
     from svla_jax.models.policy import SemanticVLAConfig
@@ -57,7 +57,7 @@ def model_config(tiny: bool, remat: bool = False, attention_impl: str | None = N
     import dataclasses
 
     dino, siglip, text, llm = dinov2_large_reg4(), siglip_so400m(), siglip_so400m_text(), llama2_7b()
-    lora = LoRAConfig(rank=64, alpha=128.0, targets=LORA_TARGETS)
+    lora = LoRAConfig(rank=64, alpha=128.0, targets=LORA_TARGETS, backward=lora_backward)
     pairs = ((2, 3), (11, 13), (20, 23))
     dtype = "bfloat16"
     if tiny:  # configs/common.py tiny()
@@ -66,7 +66,7 @@ def model_config(tiny: bool, remat: bool = False, attention_impl: str | None = N
         text = dataclasses.replace(text, vocab_size=1024, max_len=24, width=48, depth=2, num_heads=2, mlp_dim=96,
                                    projection_dim=48)
         llm = dataclasses.replace(llm, vocab_size=1024, width=64, depth=2, num_heads=4, num_kv_heads=2, mlp_dim=128)
-        lora, pairs = LoRAConfig(rank=4, alpha=8.0, targets=LORA_TARGETS), ((0, 0),)
+        lora, pairs = LoRAConfig(rank=4, alpha=8.0, targets=LORA_TARGETS, backward=lora_backward), ((0, 0),)
     return SemanticVLAConfig(dino=dino, siglip=siglip, text=text, llm=llm, dense_fuser_pairs=pairs, dtype=dtype,
                              lora=lora, remat=remat, attention_impl=attention_impl,
                              sequence_multiple=sequence_multiple)
@@ -123,7 +123,7 @@ def _flops(cost) -> float:
 
 def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, devices: int = 1,
               fsdp: int = 1, flops_only: bool = False, profile: str | None = None,
-              sequence_multiple: int | None = None) -> dict:
+              sequence_multiple: int | None = None, lora_backward: str = "explicit") -> dict:
     """batch_size is per device: the global batch is batch_size * devices, over a (devices / fsdp, fsdp)
     ('data', 'fsdp') mesh of the first `devices` devices."""
     import jax
@@ -139,7 +139,7 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
     from train.step import jit_train_step, make_train_step
 
     step_kind, attention_impl = split_which(which)
-    cfg = model_config(tiny, remat, attention_impl, sequence_multiple)
+    cfg = model_config(tiny, remat, attention_impl, sequence_multiple, lora_backward)
     opt, schedule = optim.make_optimizer(train_config()), optim.learning_rate_schedule(train_config())
     key = jax.random.PRNGKey(0)
     if devices > len(jax.devices()) or devices % fsdp:
@@ -231,7 +231,7 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
         which=which, attention_impl=attention_impl or "default", device=device.device_kind, jax=jax.__version__, batch=batch_size,
         batch_per_device=per_device_batch, devices=devices, mesh=dict(data=devices // fsdp, fsdp=fsdp),
         llm_seq_len=seq_len, sequence_multiple=cfg.token_multiple if step_kind == "jax" else None,
-        remat=remat, params_total=int(n_total), params_trainable=int(n_trainable),
+        remat=remat, lora_backward=cfg.lora.backward, params_total=int(n_total), params_trainable=int(n_trainable),
         step_ms=round(1e3 * step_s, 2), step_ms_all=[round(1e3 * t, 2) for t in times],
         samples_per_s=round(batch_size / step_s, 2), compile_s=round(compile_s, 1), init_s=round(init_s, 1),
         pipelined_step_ms=round(1e3 * pipelined_s, 2), pipelined_samples_per_s=round(batch_size / pipelined_s, 2),
@@ -343,6 +343,8 @@ def main(argv=None) -> int:
     parser.add_argument("--profile", help="JAX: a jax.profiler trace of 2 steps per measurement under DIR/<which>")
     parser.add_argument("--sequence-multiple", type=int, help="JAX full step: model.sequence_multiple (token "
                         "sequences padded once to a multiple of it; default: the config's auto, 8 with cuDNN)")
+    parser.add_argument("--lora-backward", default="explicit", choices=("explicit", "autodiff"),
+                        help="JAX steps: LoRA's backward pass (svla_jax/models/lora.py; autodiff is the baseline)")
     parser.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one measurement in this process
     parser.add_argument("--timeout", type=int, default=400, help="seconds per measurement")
     args = parser.parse_args(argv)
@@ -356,7 +358,7 @@ def main(argv=None) -> int:
         else:
             result = bench_jax(args.one, args.batch, args.steps, args.tiny, args.remat, args.devices, args.fsdp,
                                args.flops_only, os.path.join(args.profile, args.one) if args.profile else None,
-                               args.sequence_multiple)
+                               args.sequence_multiple, args.lora_backward)
         (out / f"{args.one}.json").write_text(json.dumps(result, indent=1))
         print(json.dumps(result), flush=True)
         return 0
@@ -371,7 +373,8 @@ def main(argv=None) -> int:
             + (["--remat"] if args.remat else []) + (["--flops-only"] if args.flops_only else []) \
             + ["--devices", str(args.devices), "--fsdp", str(args.fsdp)] \
             + (["--profile", args.profile] if args.profile else []) \
-            + (["--sequence-multiple", str(args.sequence_multiple)] if args.sequence_multiple else [])
+            + (["--sequence-multiple", str(args.sequence_multiple)] if args.sequence_multiple else []) \
+            + ["--lora-backward", args.lora_backward]
         started = time.time()
         try:
             proc = subprocess.run(command, capture_output=True, text=True, timeout=args.timeout, env=dict(os.environ))

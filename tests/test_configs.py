@@ -42,12 +42,15 @@ def test_paper_token_budgets():
 
 
 def test_unknown_override_key_lists_valid_keys():
-    with pytest.raises(ConfigError, match=r"unknown config key 'model\.lora\.rnak'.*'alpha', 'rank', 'targets'"):
+    with pytest.raises(ConfigError, match=r"unknown config key 'model\.lora\.rnak'.*'alpha', 'backward', 'rank', 'targets'"):
         load_config(config_path("semanticvla"), ["model.lora.rnak=3"])
     with pytest.raises(ConfigError, match=r"unknown config key 'modle'.*'model'"):
         load_config(config_path("semanticvla"), ["modle.dtype=float32"])
     with pytest.raises(ConfigError, match="is an int"):
         load_config(config_path("semanticvla"), ["model.lora.rank=big"])
+    config = load_config(config_path("semanticvla"), ["model.lora.backward=autograd"])
+    with pytest.raises(ValueError, match=r"lora\.backward must be one of \('explicit', 'autodiff'\), got 'autograd'"):
+        SemanticVLAConfig.from_dict(config.model)
 
 
 def test_overrides_are_typed():

@@ -1,11 +1,13 @@
-"""FiLM identity; LoRA: a fresh adapter equals the base model, merged equals unmerged."""
+"""FiLM identity; LoRA: a fresh adapter equals the base model, merged equals unmerged; the adapter's
+hand-written backward pass against autodiff and a float64 NumPy reference."""
 import flax
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from svla_jax.models import SemanticVLA
-from svla_jax.models.lora import Dense, LoRAConfig, merge_lora
+from svla_jax.models.lora import Dense, LoRAConfig, low_rank_product, low_rank_update, merge_lora
 from svla_jax.models.sa_pruner import FiLM, apply_film
 from svla_jax.models.vit import TransformerBlock
 
@@ -73,3 +75,55 @@ def test_fresh_lora_equals_base_and_merged_equals_unmerged():
     merged = np.asarray(forward(base_model)(merge_lora(trained, model_config.lora), batch))
     np.testing.assert_allclose(merged, unmerged, atol=2e-5)
     assert np.abs(unmerged - np.asarray(forward(model)(params, batch))).max() > 1e-3  # the adapters do act
+
+
+def _low_rank_inputs(dtype):
+    keys = jax.random.split(jax.random.PRNGKey(3), 4)
+    x = jax.random.normal(keys[0], (2, 5, 12)).astype(dtype)
+    lora_a = jax.random.normal(keys[1], (12, 4))
+    lora_b = jax.random.normal(keys[2], (4, 7))
+    cotangent = jax.random.normal(keys[3], (2, 5, 7)).astype(dtype)
+    return x, lora_a, lora_b, cotangent
+
+
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_low_rank_update_backward_equals_autodiff(dtype):
+    dtype = jnp.dtype(dtype)
+    x, lora_a, lora_b, cotangent = _low_rank_inputs(dtype)
+    ours = jax.vjp(lambda *a: low_rank_update(*a, 2.0, dtype), x, lora_a, lora_b)
+    plain = jax.vjp(lambda *a: low_rank_product(*a, 2.0, dtype), x, lora_a, lora_b)
+    np.testing.assert_array_equal(np.asarray(ours[0], np.float32), np.asarray(plain[0], np.float32))
+    # float64 NumPy reference of the gradients
+    x64, a64, b64, ct64 = (np.asarray(t, np.float64) for t in (x, lora_a, lora_b, cotangent))
+    if dtype == jnp.bfloat16:  # both paths multiply bf16-rounded factors
+        a64, b64 = (np.asarray(jnp.asarray(t, jnp.bfloat16), np.float64) for t in (a64, b64))
+    low64 = x64 @ a64
+    d_low64 = 2.0 * ct64 @ b64.T
+    reference = (d_low64 @ a64.T, np.einsum("bti,btr->ir", x64, d_low64), 2.0 * np.einsum("btr,bto->ro", low64, ct64))
+    tolerance = 1e-5 if dtype == jnp.float32 else 3e-2  # relative to each gradient's largest value
+    for name, got, want, autodiff in zip(("x", "lora_a", "lora_b"), ours[1](cotangent), reference,
+                                         plain[1](cotangent)):
+        assert got.dtype == autodiff.dtype and got.shape == want.shape, name
+        scale = np.abs(want).max()
+        assert np.abs(np.asarray(got, np.float64) - want).max() <= tolerance * scale, name
+        assert np.abs(np.asarray(autodiff, np.float64) - want).max() <= tolerance * scale, name
+
+
+def test_low_rank_update_backward_writes_adapter_gradients_without_transposes():
+    # the reason for the hand-written backward: autodiff's adapter gradients come out as [r, in] /
+    # [out, r] in bf16, then a transpose and a convert each; ours are float32 GEMM outputs as stored
+    x, lora_a, lora_b, cotangent = _low_rank_inputs(jnp.bfloat16)
+
+    def primitives(fn):
+        jaxpr = jax.make_jaxpr(lambda *a: jax.vjp(lambda *b: fn(*b, 2.0, jnp.dtype(jnp.bfloat16)), *a)[1](cotangent))(
+            x, lora_a, lora_b)
+        return [eqn.primitive.name for eqn in jaxpr.jaxpr.eqns]
+
+    assert "transpose" in primitives(low_rank_product)
+    ours = jax.make_jaxpr(lambda *a: jax.vjp(lambda *b: low_rank_update(*b, 2.0, jnp.dtype(jnp.bfloat16)), *a)[1](
+        cotangent))(x, lora_a, lora_b)
+    names = [eqn.primitive.name for eqn in ours.jaxpr.eqns]
+    assert "transpose" not in names, names
+    f32_dots = [eqn for eqn in ours.jaxpr.eqns if eqn.primitive.name == "dot_general"
+                and eqn.outvars[0].aval.dtype == jnp.float32]
+    assert sorted(eqn.outvars[0].aval.shape for eqn in f32_dots) == [(4, 7), (12, 4)]

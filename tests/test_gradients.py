@@ -69,3 +69,17 @@ def test_remat_gives_the_same_gradients():
     bad = tiny_model("semanticvla", **{"model.remat": "true", "model.remat_policy": "save_everything_please"})[2]
     with pytest.raises(ValueError, match="checkpoint_policies"):
         abstract(bad)
+
+
+def test_lora_backward_explicit_equals_autodiff_on_the_whole_model():
+    # model.lora.backward picks lora.low_rank_update's hand-written backward (the default) or JAX's own
+    _, model_config, model, params, batch = tiny("semanticvla")
+    autodiff_model = tiny_model("semanticvla", **{"model.lora.backward": "autodiff"})[2]
+    assert model_config.lora.backward == "explicit" and autodiff_model.config.lora.backward == "autodiff"
+    params = _with_nonzero_lora_b(params)
+    grad = lambda m: jax.jit(jax.grad(lambda p, b: loss_fn(m, p, b, train=False)))(params, batch)
+    explicit, autodiff = grad(model), grad(autodiff_model)
+    flat = flax.traverse_util.flatten_dict(autodiff)
+    assert any(path[-1] == "lora_a" for path in flat)
+    for path, got in flax.traverse_util.flatten_dict(explicit).items():
+        np.testing.assert_allclose(np.asarray(got), np.asarray(flat[path]), atol=1e-6, err_msg="/".join(path))

@@ -9,6 +9,7 @@ layer's output unchanged. The adapter adds (alpha / r) * x @ lora_a @ lora_b.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import re
 from typing import Any, Callable
 
@@ -21,13 +22,21 @@ from svla_jax.models.int8_matmul import int8_matmul
 Initializer = Callable[..., jax.Array]
 
 
+LORA_BACKWARDS = ("explicit", "autodiff")
+
+
 @dataclasses.dataclass(frozen=True)
 class LoRAConfig:
-    """rank 0 disables adapters everywhere; `targets` is matched with re.search on module paths."""
+    """rank 0 disables adapters everywhere; `targets` is matched with re.search on module paths.
+
+    backward: "explicit" (`low_rank_update`'s hand-written backward pass) or "autodiff" (JAX's
+    transpose of the two einsums: the same gradients, kept as the baseline for benchmarks).
+    """
 
     rank: int = 0
     alpha: float = 0.0
     targets: str = ""
+    backward: str = "explicit"
 
     def __post_init__(self):
         if self.rank < 0:
@@ -35,6 +44,8 @@ class LoRAConfig:
         if self.rank > 0 and not self.targets:
             raise ValueError("lora.rank > 0 needs lora.targets, a regex over module paths")
         re.compile(self.targets)  # fail early on a bad pattern
+        if self.backward not in LORA_BACKWARDS:
+            raise ValueError(f"lora.backward must be one of {LORA_BACKWARDS}, got {self.backward!r}")
 
     @property
     def enabled(self) -> bool:
@@ -90,9 +101,51 @@ class Dense(nn.Module):
         if self.lora.applies_to("/".join(self.scope.path)):
             lora_a = self.param("lora_a", torch_linear_init, (fan_in, self.lora.rank), self.param_dtype)
             lora_b = self.param("lora_b", nn.initializers.zeros, (self.lora.rank, self.features), self.param_dtype)
-            low_rank = jnp.einsum("...i,ir->...r", x, lora_a.astype(self.dtype))
-            y = y + jnp.einsum("...r,ro->...o", low_rank, lora_b.astype(self.dtype)) * self.lora.scale
+            update = low_rank_update if self.lora.backward == "explicit" else low_rank_product
+            y = y + update(x, lora_a, lora_b, self.lora.scale, jnp.dtype(self.dtype))
         return y
+
+
+def low_rank_product(x: jax.Array, lora_a: jax.Array, lora_b: jax.Array, scale: float, dtype: Any) -> jax.Array:
+    """scale * x @ lora_a @ lora_b in `dtype`, differentiated by JAX's own rules. x: [..., in] -> [..., out]."""
+    low_rank = jnp.einsum("...i,ir->...r", x, lora_a.astype(dtype))
+    return jnp.einsum("...r,ro->...o", low_rank, lora_b.astype(dtype)) * scale
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def low_rank_update(x: jax.Array, lora_a: jax.Array, lora_b: jax.Array, scale: float, dtype: Any) -> jax.Array:
+    """scale * x @ lora_a @ lora_b, computed in `dtype`. x: [..., in], lora_a: [in, r], lora_b: [r, out].
+
+    `low_rank_product` with a hand-written backward pass. Autodiff's transpose of
+    `x @ lora_a` and `low_rank @ lora_b` makes each adapter gradient as [r, in] / [out, r] in the
+    compute dtype, then transposes it and converts it to the parameters' dtype: one more pass per
+    adapter gradient in every layer (kernels named after these transposes take ~12 ms of the full-size
+    train step's profile, docs/BENCHMARKS.md). Here each gradient is one GEMM that contracts the token
+    rows and writes [in, r] / [r, out] directly, accumulated and stored in float32.
+    """
+    return low_rank_product(x, lora_a, lora_b, scale, dtype)
+
+
+def _low_rank_fwd(x, lora_a, lora_b, scale, dtype):
+    low_rank = jnp.einsum("...i,ir->...r", x, lora_a.astype(dtype))
+    y = jnp.einsum("...r,ro->...o", low_rank, lora_b.astype(dtype)) * scale  # = low_rank_product
+    return y, (x, low_rank, lora_a, lora_b)
+
+
+def _low_rank_bwd(scale, dtype, residuals, d_y):
+    x, low_rank, lora_a, lora_b = residuals
+    rows = lambda t: t.reshape(-1, t.shape[-1])  # [..., n] -> [tokens, n]: a bitcast
+    contract_rows = (((0,), (0,)), ((), ()))
+    # the scale goes on the [..., r] and [r, out] products, not on d_y's [..., out]
+    d_low_rank = jnp.einsum("...o,ro->...r", d_y, lora_b.astype(dtype)) * scale
+    d_lora_b = jax.lax.dot_general(rows(low_rank), rows(d_y), contract_rows,
+                                   preferred_element_type=jnp.float32) * scale
+    d_lora_a = jax.lax.dot_general(rows(x), rows(d_low_rank), contract_rows, preferred_element_type=jnp.float32)
+    d_x = jnp.einsum("...r,ir->...i", d_low_rank, lora_a.astype(dtype))
+    return d_x.astype(x.dtype), d_lora_a.astype(lora_a.dtype), d_lora_b.astype(lora_b.dtype)
+
+
+low_rank_update.defvjp(_low_rank_fwd, _low_rank_bwd)
 
 
 def merge_lora(params: Any, lora: LoRAConfig) -> Any:
