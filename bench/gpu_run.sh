@@ -139,22 +139,19 @@ case "$part" in
       --timeout 300 --profile /root/prof_train --out /root/train_out > "$OUT/train_step.log" 2>&1
     echo "train_step exit $?" >> "$OUT/status.txt"
     cp /root/train_out/summary.json "$OUT/train_summary.json"  # (at most 8 files come back: not each <which>.json)
-    # BASELINE_MULTIPLE=1: the cuDNN step once more with model.sequence_multiple=1 (no token padding), the
-    # same-machine baseline for the aligned token counts (~230 s)
-    if [ -n "${BASELINE_MULTIPLE:-}" ]; then
-      timeout 280 python -m bench.train_step --which jax_cudnn --sequence-multiple "$BASELINE_MULTIPLE" --batch 16 \
-        --steps 10 --timeout 270 --out /root/train_out_base > "$OUT/train_step_base.log" 2>&1
-      echo "train_step baseline exit $?" >> "$OUT/status.txt"
-      cp /root/train_out_base/summary.json "$OUT/train_summary_base.json"
-    fi
-    # LORA_BASELINE=1: the cuDNN step once more with LoRA's backward left to autodiff (model.lora.backward=autodiff,
-    # the transpose + convert per adapter gradient that lora.low_rank_update removes), same machine (~230 s)
-    if [ -n "${LORA_BASELINE:-}" ]; then
-      timeout 280 python -m bench.train_step --which jax_cudnn --lora-backward autodiff --batch 16 \
-        --steps 10 --timeout 270 --out /root/train_out_lora > "$OUT/train_step_lora_autodiff.log" 2>&1
-      echo "train_step lora autodiff exit $?" >> "$OUT/status.txt"
-      cp /root/train_out_lora/summary.json "$OUT/train_summary_lora_autodiff.json"
-    fi
+    # a same-machine baseline: the cuDNN step once more with other bench.train_step flags (~230 s each)
+    train_baseline() {  # NAME FLAGS...: train_step_NAME.log, train_summary_NAME.json
+      name=$1; shift
+      timeout 280 python -m bench.train_step --which jax_cudnn "$@" --batch 16 --steps 10 --timeout 270 \
+        --out "/root/train_out_$name" > "$OUT/train_step_$name.log" 2>&1
+      echo "train_step baseline $name exit $?" >> "$OUT/status.txt"
+      cp "/root/train_out_$name/summary.json" "$OUT/train_summary_$name.json"
+    }
+    # BASELINE_MULTIPLE=1: model.sequence_multiple=1 (no token padding), for the aligned token counts
+    [ -n "${BASELINE_MULTIPLE:-}" ] && train_baseline base --sequence-multiple "$BASELINE_MULTIPLE"
+    # LORA_BASELINE=1: LoRA's backward left to autodiff (model.lora.backward=autodiff: the transpose + convert
+    # per adapter gradient that lora.low_rank_update removes)
+    [ -n "${LORA_BASELINE:-}" ] && train_baseline lora_autodiff --lora-backward autodiff
     for which in jax_cudnn jax jax_llm; do flat_trace "/root/prof_train/$which" "$OUT/train_$which.xplane.pb"; done
     ;;
   sim-warm)  # compile MJX-warp's kernels (~250 s on a fresh machine, CPU-bound) into ~/.cache/warp in the

@@ -57,7 +57,7 @@ def model_config(tiny: bool, remat: bool = False, attention_impl: str | None = N
     import dataclasses
 
     dino, siglip, text, llm = dinov2_large_reg4(), siglip_so400m(), siglip_so400m_text(), llama2_7b()
-    lora = LoRAConfig(rank=64, alpha=128.0, targets=LORA_TARGETS, backward=lora_backward)
+    lora = LoRAConfig(rank=64, alpha=128.0, targets=LORA_TARGETS)
     pairs = ((2, 3), (11, 13), (20, 23))
     dtype = "bfloat16"
     if tiny:  # configs/common.py tiny()
@@ -66,10 +66,10 @@ def model_config(tiny: bool, remat: bool = False, attention_impl: str | None = N
         text = dataclasses.replace(text, vocab_size=1024, max_len=24, width=48, depth=2, num_heads=2, mlp_dim=96,
                                    projection_dim=48)
         llm = dataclasses.replace(llm, vocab_size=1024, width=64, depth=2, num_heads=4, num_kv_heads=2, mlp_dim=128)
-        lora, pairs = LoRAConfig(rank=4, alpha=8.0, targets=LORA_TARGETS, backward=lora_backward), ((0, 0),)
+        lora, pairs = LoRAConfig(rank=4, alpha=8.0, targets=LORA_TARGETS), ((0, 0),)
     return SemanticVLAConfig(dino=dino, siglip=siglip, text=text, llm=llm, dense_fuser_pairs=pairs, dtype=dtype,
-                             lora=lora, remat=remat, attention_impl=attention_impl,
-                             sequence_multiple=sequence_multiple)
+                             lora=dataclasses.replace(lora, backward=lora_backward), remat=remat,
+                             attention_impl=attention_impl, sequence_multiple=sequence_multiple)
 
 
 REFERENCE = {"jax": "torch_full", "jax_llm": "torch"}  # each JAX step -> its like-for-like PyTorch measurement

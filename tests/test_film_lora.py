@@ -114,16 +114,13 @@ def test_low_rank_update_backward_writes_adapter_gradients_without_transposes():
     # [out, r] in bf16, then a transpose and a convert each; ours are float32 GEMM outputs as stored
     x, lora_a, lora_b, cotangent = _low_rank_inputs(jnp.bfloat16)
 
-    def primitives(fn):
-        jaxpr = jax.make_jaxpr(lambda *a: jax.vjp(lambda *b: fn(*b, 2.0, jnp.dtype(jnp.bfloat16)), *a)[1](cotangent))(
-            x, lora_a, lora_b)
-        return [eqn.primitive.name for eqn in jaxpr.jaxpr.eqns]
+    def backward_eqns(fn):
+        backward = lambda *a: jax.vjp(lambda *b: fn(*b, 2.0, jnp.dtype(jnp.bfloat16)), *a)[1](cotangent)
+        return jax.make_jaxpr(backward)(x, lora_a, lora_b).jaxpr.eqns
 
-    assert "transpose" in primitives(low_rank_product)
-    ours = jax.make_jaxpr(lambda *a: jax.vjp(lambda *b: low_rank_update(*b, 2.0, jnp.dtype(jnp.bfloat16)), *a)[1](
-        cotangent))(x, lora_a, lora_b)
-    names = [eqn.primitive.name for eqn in ours.jaxpr.eqns]
+    assert "transpose" in [eqn.primitive.name for eqn in backward_eqns(low_rank_product)]
+    ours = backward_eqns(low_rank_update)
+    names = [eqn.primitive.name for eqn in ours]
     assert "transpose" not in names, names
-    f32_dots = [eqn for eqn in ours.jaxpr.eqns if eqn.primitive.name == "dot_general"
-                and eqn.outvars[0].aval.dtype == jnp.float32]
+    f32_dots = [eqn for eqn in ours if eqn.primitive.name == "dot_general" and eqn.outvars[0].aval.dtype == jnp.float32]
     assert sorted(eqn.outvars[0].aval.shape for eqn in f32_dots) == [(4, 7), (12, 4)]

@@ -108,8 +108,13 @@ class Dense(nn.Module):
 
 def low_rank_product(x: jax.Array, lora_a: jax.Array, lora_b: jax.Array, scale: float, dtype: Any) -> jax.Array:
     """scale * x @ lora_a @ lora_b in `dtype`, differentiated by JAX's own rules. x: [..., in] -> [..., out]."""
+    return _low_rank_forward(x, lora_a, lora_b, scale, dtype)[0]
+
+
+def _low_rank_forward(x, lora_a, lora_b, scale, dtype):
+    """(scale * x @ lora_a @ lora_b, x @ lora_a): the product and its [..., r] intermediate."""
     low_rank = jnp.einsum("...i,ir->...r", x, lora_a.astype(dtype))
-    return jnp.einsum("...r,ro->...o", low_rank, lora_b.astype(dtype)) * scale
+    return jnp.einsum("...r,ro->...o", low_rank, lora_b.astype(dtype)) * scale, low_rank
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
@@ -127,8 +132,7 @@ def low_rank_update(x: jax.Array, lora_a: jax.Array, lora_b: jax.Array, scale: f
 
 
 def _low_rank_fwd(x, lora_a, lora_b, scale, dtype):
-    low_rank = jnp.einsum("...i,ir->...r", x, lora_a.astype(dtype))
-    y = jnp.einsum("...r,ro->...o", low_rank, lora_b.astype(dtype)) * scale  # = low_rank_product
+    y, low_rank = _low_rank_forward(x, lora_a, lora_b, scale, dtype)
     return y, (x, low_rank, lora_a, lora_b)
 
 
