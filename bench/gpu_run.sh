@@ -42,6 +42,16 @@ flat_trace() {
   f=$(find "$1" -name '*.xplane.pb' 2>/dev/null | head -n 1)
   [ -n "$f" ] && python3 -c 'import lzma, sys; open(sys.argv[2], "wb").write(lzma.compress(open(sys.argv[1], "rb").read(), preset=6))' "$f" "$2.xz"
 }
+# the first of the given --xla_gpu_command_buffer_update_mode values that this jaxlib's flag parser accepts
+# (an unknown value aborts XLA at start-up; the parse is the same on the CPU backend, so no GPU is needed)
+accepted_update_mode() {
+  for value in "$@"; do
+    if XLA_FLAGS="--xla_gpu_command_buffer_update_mode=$value" JAX_PLATFORMS=cpu \
+        python -c 'import jax; jax.numpy.zeros(1).block_until_ready()' > /dev/null 2>&1; then
+      echo "$value"; return
+    fi
+  done
+}
 # the scene travels once (its own call) and is kept outside the checkout, which each call replaces
 SCENE=${SCENE:-/root/scene/00}
 if [ -d .gpu_scene/00 ] && [ ! -d "$SCENE" ]; then mkdir -p "$(dirname "$SCENE")" && cp -r .gpu_scene/00 "$SCENE"; fi
@@ -67,12 +77,23 @@ case "$part" in
       # (mode cublas: command buffers on, XLA's Triton GEMMs off, so every matmul goes to cuBLAS)
       flags=""; [ "$mode" = off ] && flags="--xla_gpu_enable_command_buffer="
       case "$mode" in cublas*) flags="--xla_gpu_enable_triton_gemm=false" ;; esac
-      # (cublas-never / cublas-capture: also XLA's command buffer update mode NEVER_UPDATE /
-      # CAPTURE_CMD_NEVER_UPDATE: the CUDA graph is recorded once against stable virtual addresses, the
-      # buffers remapped under it, instead of updating its nodes when a buffer moves; the JSON line's
-      # fresh_inputs_check shows the actions still follow the inputs)
-      [ "$mode" = cublas-never ] && flags="$flags --xla_gpu_command_buffer_update_mode=NEVER_UPDATE"
-      [ "$mode" = cublas-capture ] && flags="$flags --xla_gpu_command_buffer_update_mode=CAPTURE_CMD_NEVER_UPDATE"
+      # (cublas-never / cublas-skiptemp / cublas-capture: also an XLA command buffer update mode that
+      # records the CUDA graph once against stable virtual addresses and remaps the buffers under it,
+      # instead of updating its nodes when a buffer moves; the JSON line's fresh_inputs_check shows the
+      # actions still follow the inputs. The names differ between XLA versions, so each mode takes the
+      # first value this jaxlib accepts (jaxlib 0.10: NEVER_UPDATE / CAPTURE_CMD_NEVER_UPDATE; 0.11:
+      # SKIP_PROFILED, parameters, temporaries and outputs remapped after 3 profiled calls / SKIP_TEMP,
+      # temporaries only); a mode this jaxlib has no value for is skipped, with a line in status.txt)
+      update_mode=""
+      case "$mode" in
+        cublas-never) update_mode=$(accepted_update_mode SKIP_PROFILED NEVER_UPDATE) ;;
+        cublas-skiptemp) update_mode=$(accepted_update_mode SKIP_TEMP) ;;
+        cublas-capture) update_mode=$(accepted_update_mode CAPTURE_CMD_NEVER_UPDATE) ;;
+      esac
+      case "$mode" in cublas-*)
+        if [ -z "$update_mode" ]; then echo "latency-probe $mode skipped: this jaxlib has no such update mode" >> "$OUT/status.txt"; continue; fi
+        flags="$flags --xla_gpu_command_buffer_update_mode=$update_mode" ;;
+      esac
       # each mode: the LLM's separate q/k/v, gate/up weights, then the fused layout (llama.fuse_projections)
       # PROBE_VLOG=1: XLA logs each command buffer update (how many allocations moved, how many commands
       # were re-recorded and how long it took) into the mode's log

@@ -20,6 +20,24 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # Llama-2-7B's fused inference layout (deploy.to_inference: qkv_proj, gate_up_proj) and its o / down projections
 LLM_SHAPES = {"qkv_proj": (4096, 12288), "o_proj": (4096, 4096), "gate_up_proj": (4096, 22016),
               "down_proj": (11008, 4096)}
+# block_m x block_n x block_k[xwarps[xstages[xsplit_k]]]; 'auto' = default_tiling. None of these spills
+# registers on sm_90 (python -m bench.int8_ptx, which compiles them here without a GPU)
+DEFAULT_TILINGS = "auto,128x64x128,128x64x128x8x3,128x128x128x8x3,128x128x64x8x3x2"
+
+
+def parse_tiling(spec: str, rows: int, k: int, n: int):
+    """A Tiling from its spec ('auto': default_tiling for the shape; None where it does not tile it)."""
+    from svla_jax.models.int8_matmul import Tiling, default_tiling
+
+    tiling = default_tiling(rows, k, n) if spec == "auto" else Tiling(*(int(part) for part in spec.split("x")))
+    if tiling is None or k % (tiling.block_k * tiling.split_k) or n % tiling.block_n:
+        return None
+    return tiling
+
+
+def tiling_name(tiling) -> str:
+    return (f"{tiling.block_m}x{tiling.block_n}x{tiling.block_k}x{tiling.num_warps}x{tiling.num_stages}"
+            f"x{tiling.split_k}")
 
 
 def main(argv=None) -> int:
@@ -28,7 +46,7 @@ def main(argv=None) -> int:
     parser.add_argument("--runs", type=int, default=30)
     parser.add_argument("--repeat", type=int, default=8, help="GEMMs per timed call")
     parser.add_argument("--shapes", default=",".join(LLM_SHAPES))
-    parser.add_argument("--tilings", default="auto,128x64x128,128x128x128x8x3,128x256x64x8x3,128x128x64x8x3x2",
+    parser.add_argument("--tilings", default=DEFAULT_TILINGS,
                         help="Pallas tilings block_m x block_n x block_k[xwarps[xstages[xsplit_k]]]; 'auto' = "
                         "default_tiling")
     parser.add_argument("--out")
@@ -39,7 +57,7 @@ def main(argv=None) -> int:
     import numpy as np
 
     sys.path.insert(0, ROOT)
-    from svla_jax.models.int8_matmul import Tiling, default_tiling, int8_matmul
+    from svla_jax.models.int8_matmul import int8_matmul
 
     out = open(args.out, "a") if args.out else None
 
@@ -95,18 +113,13 @@ def main(argv=None) -> int:
         us = timed(chain(lambda a, b, c: int8_matmul(a, b, c, "xla")), x, w8, scale)
         record("int8 xla", us, w8.size, one("xla"))
         for spec in args.tilings.split(","):
-            if spec == "auto":
-                tiling = default_tiling(args.rows, k, n)
-            else:
-                parts = [int(p) for p in spec.split("x")]
-                tiling = Tiling(*parts)
-            if tiling is None or k % (tiling.block_k * tiling.split_k) or n % tiling.block_n:
+            tiling = parse_tiling(spec, args.rows, k, n)
+            if tiling is None:
                 continue
             try:
                 us = timed(chain(lambda a, b, c, t=tiling: int8_matmul(a, b, c, "pallas", t)), x, w8, scale)
-                record("int8 pallas", us, w8.size, one("pallas", tiling), tiling=spec if spec != "auto" else
-                       f"auto {tiling.block_m}x{tiling.block_n}x{tiling.block_k}x{tiling.num_warps}x{tiling.num_stages}"
-                       f"x{tiling.split_k}")
+                record("int8 pallas", us, w8.size, one("pallas", tiling),
+                       tiling=spec if spec != "auto" else f"auto {tiling_name(tiling)}")
             except Exception as error:  # a tiling Triton rejects (shared memory, registers): report it, go on
                 emit(dict(base, variant="int8 pallas", tiling=spec, error=f"{type(error).__name__}: {str(error)[:300]}"))
     return 0

@@ -19,7 +19,9 @@ import os
 import pathlib
 import time
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+from svla_jax.sim import cpu_flags  # imports jax but starts no backend
+
+cpu_flags.apply()  # MJX on the CPU, before JAX starts a backend
 
 
 def measure(scene, num_worlds: int, image_size: int, steps: int, rounds: int, repeats: int) -> dict:

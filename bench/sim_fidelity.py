@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+from bench.solver_sweep import add_solver_args, solver_grid
+from svla_jax.sim import cpu_flags  # imports jax but starts no backend
 
-from bench.solver_sweep import add_solver_args, solver_grid  # noqa: E402  (no JAX import)
+cpu_flags.apply()  # MJX on the CPU, before JAX starts a backend
 
 
 def main() -> None:

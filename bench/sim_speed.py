@@ -31,7 +31,7 @@ kernels launch one thread per (world, row) of it, used or not.
 
 On CPU, physics only, as in docs/SIM.md's solver sweep:
 
-    XLA_FLAGS=--xla_cpu_use_fusion_emitters=false python -m bench.sim_speed --worlds 32 --steps 6 \
+    python -m bench.sim_speed --worlds 32 --steps 6 \
         --no-render --iterations 100,20,10,5,2
 """
 from __future__ import annotations
@@ -43,6 +43,9 @@ import pathlib
 import time
 
 from bench.solver_sweep import add_solver_args, comma_list, solver_grid
+from svla_jax.sim import cpu_flags  # imports jax but starts no backend
+
+cpu_flags.apply()  # MJX on the CPU (a CPU-only flag, so harmless on a GPU), before JAX starts a backend
 
 
 def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, substep: str = "split",

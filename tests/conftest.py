@@ -7,7 +7,7 @@ os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
 os.environ.setdefault("CUDA_VISIBLE_DEVICES", "")
 _flags = os.environ.get("XLA_FLAGS", "")
-_wanted = ["--xla_force_host_platform_device_count=8", "--xla_cpu_use_fusion_emitters=false"]
+_wanted = ["--xla_force_host_platform_device_count=8"]
 _OPTIMIZE = os.environ.get("SVLA_XLA_OPTIMIZE", "0") == "1"
 if not _OPTIMIZE:
     # Tiny models: compile time dominates, so skip XLA's expensive CPU optimisations (~4x faster
@@ -17,6 +17,10 @@ for flag in _wanted:
     if flag.split("=")[0] not in _flags:
         _flags += " " + flag
 os.environ["XLA_FLAGS"] = _flags.strip()
+
+from svla_jax.sim import cpu_flags  # noqa: E402  (imports jax but starts no backend)
+
+cpu_flags.apply()  # MJX on the CPU: XLA's older CPU emitters, where this jaxlib still has them
 
 import jax  # noqa: E402  (after XLA_FLAGS)
 

@@ -43,7 +43,7 @@ def test_leading_axes_and_default_tiling():
     y = gemm.int8_matmul(x.reshape(2, 3, 64), kernel, scale, "pallas")
     np.testing.assert_allclose(np.asarray(y, np.float64).reshape(6, 32), reference, rtol=0,
                                atol=8e-3 * np.abs(reference).max())
-    assert gemm.default_tiling(128, 4096, 22016) == gemm.Tiling(128, 128, 128)  # 172 programs
+    assert gemm.default_tiling(128, 4096, 22016) == gemm.Tiling(128, 128, 128, 8, 3)  # 172 programs
     assert gemm.default_tiling(128, 4096, 4096).block_n == 32  # narrower tiles: 128 programs, not 32
     assert gemm.default_tiling(128, 4096, 4100) is None
 
@@ -93,8 +93,9 @@ def test_lowers_to_triton_for_a_gpu(k, n):
     operands = (jax.ShapeDtypeStruct((128, k), jnp.bfloat16), jax.ShapeDtypeStruct((k, n), jnp.int8),
                 jax.ShapeDtypeStruct((n,), jnp.float32))
     tiling = gemm.default_tiling(128, k, n)
-    lowered = jax.jit(lambda x, w, s: gemm.pallas_int8_matmul(x, w, s, tiling)).trace(*operands).lower(
-        lowering_platforms=("cuda",))
+    with gemm.abstract_gpu():
+        lowered = jax.jit(lambda x, w, s: gemm.pallas_int8_matmul(x, w, s, tiling)).trace(*operands).lower(
+            lowering_platforms=("cuda",))
     assert "triton" in lowered.as_text()
 
 
@@ -109,8 +110,9 @@ def test_split_k_matches_numpy_and_lowers():
     operands = (jax.ShapeDtypeStruct((128, 4096), jnp.bfloat16), jax.ShapeDtypeStruct((4096, 4096), jnp.int8),
                 jax.ShapeDtypeStruct((4096,), jnp.float32))
     big = gemm.Tiling(128, 128, 64, num_warps=8, num_stages=3, split_k=4)
-    lowered = jax.jit(lambda a, b, c: gemm.pallas_int8_matmul(a, b, c, big)).trace(*operands).lower(
-        lowering_platforms=("cuda",))
+    with gemm.abstract_gpu():
+        lowered = jax.jit(lambda a, b, c: gemm.pallas_int8_matmul(a, b, c, big)).trace(*operands).lower(
+            lowering_platforms=("cuda",))
     assert "triton" in lowered.as_text()
 
 
@@ -131,3 +133,23 @@ def test_best_tilings_from_benchmark_lines(tmp_path):
     with gemm.use("pallas", {(64, 32): gemm.Tiling(16, 16, 32, split_k=2)}):
         y = gemm.int8_matmul(x, kernel, scale)
     assert np.abs(np.asarray(y, np.float64) - reference).max() / np.abs(reference).max() < 8e-3
+
+
+
+@pytest.mark.parametrize("k,n", [(4096, 12288), (4096, 4096), (4096, 22016), (11008, 4096)])
+def test_default_tilings_compile_for_sm90_without_spills(k, n):
+    # the Triton compiler (the triton package: its own LLVM and ptxas) builds the kernel for an H100 here,
+    # with no GPU: the batch-1 LLM GEMMs' default tilings must keep their accumulators in registers (a
+    # spill is a local-memory round trip in the inner loop), fit the H100's shared memory, use wgmma
+    from bench import int8_ptx
+
+    usage = int8_ptx.compile_tiling(128, k, n, gemm.default_tiling(128, k, n))
+    assert usage["spill_stack_bytes"] == 0 and usage["local_bytes"] == 0, usage
+    assert usage["shared_fits_h100"] and usage["wgmma"], usage
+
+
+def test_the_spill_check_sees_a_spill():
+    from bench import int8_ptx
+
+    spilling = int8_ptx.compile_tiling(128, 4096, 4096, gemm.Tiling(128, 128, 128, num_warps=4, num_stages=4))
+    assert spilling["spill_stack_bytes"] > 0, spilling

@@ -98,6 +98,11 @@ def default_tiling(m: int, k: int, n: int) -> Tiling | None:
     block_n = next((b for b in (128, 64, 32, 16) if n % b == 0 and (n // b) * -(-m // block_m) >= 128), None)
     block_n = block_n or next(b for b in (128, 64, 32, 16) if n % b == 0)
     block_k = next(b for b in (128, 64, 32, 16) if k % b == 0)
+    if block_m * block_n >= 128 * 128:
+        # 4 warps would hold 128 float32 accumulators per thread: ptxas then spills to local memory (255
+        # registers and 168 bytes of stack per thread for 128x128x128 on sm_90, bench.int8_ptx); 8 warps
+        # halve that (170 registers, no spill; 3 stages = 160 KiB of shared memory)
+        return Tiling(block_m, block_n, block_k, num_warps=8, num_stages=3)
     return Tiling(block_m, block_n, block_k)
 
 
@@ -156,6 +161,16 @@ def pallas_int8_matmul(x2d: jax.Array, kernel: jax.Array, scale: jax.Array, tili
     if splits > 1:  # one fusion: the sum over splits, the per-channel scale, the cast
         y = (jnp.sum(y, axis=0) * scale[None, :]).astype(x2d.dtype)
     return y[:m] if padded_m != m else y
+
+
+def abstract_gpu(device_kind: str = "NVIDIA H100 80GB HBM3", num_cores: int = 132):
+    """Context for lowering the Pallas kernel for a GPU on a machine without one (lower(lowering_platforms=
+    ("cuda",)) under it): the Triton lowering reads the target's compute capability from the device, which
+    jax >= 0.11 takes from an abstract mesh's device when no GPU is present (jax 0.10 assumes sm_90)."""
+    sharding = jax.sharding
+    device = sharding.AbstractDevice(device_kind=device_kind, num_cores=num_cores, platform="cuda")
+    mesh = sharding.AbstractMesh((1,), ("gpu",), (sharding.AxisType.Explicit,), abstract_device=device)
+    return sharding.use_abstract_mesh(mesh)
 
 
 def xla_int8_matmul(x: jax.Array, kernel: jax.Array, scale: jax.Array) -> jax.Array:

@@ -306,8 +306,12 @@ class SemanticVLA(nn.Module):
                                                  instruction.get(f"{tower}_film"), real[tower])
                 done[tower] = block + 1
             dino_p, siglip_p = fusion(tokens["dino"][:, patches("dino")], tokens["siglip"][:, patches("siglip")])
-            tokens["dino"] = tokens["dino"].at[:, patches("dino")].set(dino_p)
-            tokens["siglip"] = tokens["siglip"].at[:, patches("siglip")].set(siglip_p)
+            # written back by concatenation, not .at[:, span].set: under jax.pmap, jaxlib 0.11.2's Shardy
+            # partitioner segfaults on the model with that dynamic-update-slice (tests/test_train_step.py)
+            for tower, fused_patches in (("dino", dino_p), ("siglip", siglip_p)):
+                span = patches(tower)
+                tokens[tower] = jnp.concatenate([tokens[tower][:, :span.start], fused_patches,
+                                                 tokens[tower][:, span.stop:]], axis=1)
         for tower in TOWERS:
             stop = c.feature_block(tower) + 1
             films = instruction.get(f"{tower}_film")

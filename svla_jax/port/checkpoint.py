@@ -9,6 +9,7 @@ Layout of DIR:
 from __future__ import annotations
 
 import contextlib
+import inspect
 import json
 import pathlib
 import re
@@ -50,6 +51,11 @@ def save_ported(out: str | pathlib.Path, flat: dict[str, np.ndarray], meta: dict
 def _numpy_written_in_place():
     from orbax.checkpoint import type_handlers
 
+    if "deepcopy_host_arrays" not in inspect.signature(type_handlers.NumpyHandler).parameters:
+        # an older Orbax (0.12.4 has no such option) copies every host array before writing: it still
+        # saves correctly, with the copy's memory
+        yield
+        return
     previous = type_handlers.get_type_handler(np.ndarray)
     type_handlers.register_type_handler(np.ndarray, type_handlers.NumpyHandler(deepcopy_host_arrays=False),
                                         override=True)
