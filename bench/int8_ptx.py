@@ -6,8 +6,8 @@
 
 For each LLM GEMM shape at batch 1 (`rows` token rows) and each tiling (bench.int8_matmul's format:
 block_m x block_n x block_k[xwarps[xstages[xsplit_k]]], 'auto' = default_tiling): svla_jax/models/
-int8_matmul.py's kernel is lowered for a CUDA target by JAX (cross-platform lowering, an abstract H100
-standing in for the GPU), its Triton IR is compiled by the `triton` package for sm_90a, and the cubin's
+int8_matmul.py's kernel is lowered for a CUDA target by JAX (`lower_for_gpu`: cross-platform lowering, an
+abstract H100 standing in for the GPU), its Triton IR is compiled by the `triton` package for sm_90a, and the cubin's
 resource use is read with cuobjdump. One JSON line per (shape, tiling): registers per thread, spill stack
 bytes per thread (0 wanted: a spill is a round trip to local memory in the inner loop), shared memory per
 program against the H100's 227 KiB, whether the product uses Hopper's wgmma, and the error where a step
@@ -34,9 +34,7 @@ H100_SHARED_BYTES = 232_448  # the most shared memory one block may use on sm_90
 
 
 def triton_ir(rows: int, k: int, n: int, tiling) -> str:
-    """The kernel's Triton IR (MLIR text) as JAX lowers it for an H100."""
-    import jax
-    import jax.numpy as jnp
+    """The kernel's Triton IR (MLIR text) as JAX lowers it for an H100 (int8_matmul.lower_for_gpu)."""
     from jax._src.pallas.triton import lowering as triton_lowering
 
     from svla_jax.models import int8_matmul as gemm
@@ -49,13 +47,9 @@ def triton_ir(rows: int, k: int, n: int, tiling) -> str:
         modules.append(result.module.operation.get_asm(enable_debug_info=False))
         return result
 
-    operands = (jax.ShapeDtypeStruct((rows, k), jnp.bfloat16), jax.ShapeDtypeStruct((k, n), jnp.int8),
-                jax.ShapeDtypeStruct((n,), jnp.float32))
     triton_lowering.lower_jaxpr_to_triton_module = capture
     try:
-        with gemm.abstract_gpu():
-            jax.jit(lambda x, w, s: gemm.pallas_int8_matmul(x, w, s, tiling)).trace(*operands).lower(
-                lowering_platforms=("cuda",))
+        gemm.lower_for_gpu(rows, k, n, tiling)
     finally:
         triton_lowering.lower_jaxpr_to_triton_module = lower_module
     if len(modules) != 1:

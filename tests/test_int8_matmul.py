@@ -90,12 +90,7 @@ def test_auto_takes_pallas_only_where_the_product_is_weight_bound():
 def test_lowers_to_triton_for_a_gpu(k, n):
     # cross-platform lowering runs the Pallas -> Triton IR lowering here, with no GPU: the kernel's ops
     # and block shapes are ones Triton accepts (the PTX compile itself happens in XLA on the GPU)
-    operands = (jax.ShapeDtypeStruct((128, k), jnp.bfloat16), jax.ShapeDtypeStruct((k, n), jnp.int8),
-                jax.ShapeDtypeStruct((n,), jnp.float32))
-    tiling = gemm.default_tiling(128, k, n)
-    with gemm.abstract_gpu():
-        lowered = jax.jit(lambda x, w, s: gemm.pallas_int8_matmul(x, w, s, tiling)).trace(*operands).lower(
-            lowering_platforms=("cuda",))
+    lowered = gemm.lower_for_gpu(128, k, n, gemm.default_tiling(128, k, n))
     assert "triton" in lowered.as_text()
 
 
@@ -107,13 +102,8 @@ def test_split_k_matches_numpy_and_lowers():
     assert np.abs(np.asarray(y, np.float64) - reference).max() / np.abs(reference).max() < 8e-3
     with pytest.raises(ValueError, match="split_k must divide"):
         gemm.int8_matmul(x, kernel, scale, "pallas", gemm.Tiling(32, 32, 128, split_k=4))
-    operands = (jax.ShapeDtypeStruct((128, 4096), jnp.bfloat16), jax.ShapeDtypeStruct((4096, 4096), jnp.int8),
-                jax.ShapeDtypeStruct((4096,), jnp.float32))
     big = gemm.Tiling(128, 128, 64, num_warps=8, num_stages=3, split_k=4)
-    with gemm.abstract_gpu():
-        lowered = jax.jit(lambda a, b, c: gemm.pallas_int8_matmul(a, b, c, big)).trace(*operands).lower(
-            lowering_platforms=("cuda",))
-    assert "triton" in lowered.as_text()
+    assert "triton" in gemm.lower_for_gpu(128, 4096, 4096, big).as_text()
 
 
 def test_best_tilings_from_benchmark_lines(tmp_path):

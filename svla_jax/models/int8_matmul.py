@@ -163,14 +163,20 @@ def pallas_int8_matmul(x2d: jax.Array, kernel: jax.Array, scale: jax.Array, tili
     return y[:m] if padded_m != m else y
 
 
-def abstract_gpu(device_kind: str = "NVIDIA H100 80GB HBM3", num_cores: int = 132):
-    """Context for lowering the Pallas kernel for a GPU on a machine without one (lower(lowering_platforms=
-    ("cuda",)) under it): the Triton lowering reads the target's compute capability from the device, which
-    jax >= 0.11 takes from an abstract mesh's device when no GPU is present (jax 0.10 assumes sm_90)."""
+def lower_for_gpu(rows: int, k: int, n: int, tiling: Tiling, device_kind: str = "NVIDIA H100 80GB HBM3",
+                  num_cores: int = 132) -> jax.stages.Lowered:
+    """pallas_int8_matmul of x [rows, k] bf16, kernel [k, n] int8, scale [n] lowered for a CUDA GPU on a
+    machine without one (the Pallas -> Triton lowering runs; nothing is compiled). The Triton lowering
+    reads the target's compute capability from the device, which jax >= 0.11 takes from an abstract
+    mesh's device when no GPU is present (jax 0.10 assumes sm_90)."""
     sharding = jax.sharding
     device = sharding.AbstractDevice(device_kind=device_kind, num_cores=num_cores, platform="cuda")
     mesh = sharding.AbstractMesh((1,), ("gpu",), (sharding.AxisType.Explicit,), abstract_device=device)
-    return sharding.use_abstract_mesh(mesh)
+    operands = (jax.ShapeDtypeStruct((rows, k), jnp.bfloat16), jax.ShapeDtypeStruct((k, n), jnp.int8),
+                jax.ShapeDtypeStruct((n,), jnp.float32))
+    with sharding.use_abstract_mesh(mesh):
+        return jax.jit(lambda x, w, s: pallas_int8_matmul(x, w, s, tiling)).trace(*operands).lower(
+            lowering_platforms=("cuda",))
 
 
 def xla_int8_matmul(x: jax.Array, kernel: jax.Array, scale: jax.Array) -> jax.Array:

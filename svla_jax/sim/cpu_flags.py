@@ -4,7 +4,7 @@
 MJX graph. It only concerns the CPU backend, so it is harmless where the physics runs on a GPU. XLA
 retired those emitters and the flag with them: jaxlib 0.10.2 accepts it, jaxlib 0.11.2 aborts the
 process at start-up on it ("Unknown flag in XLA_FLAGS"). So it is added only where the installed jaxlib
-still has it (`fusion_emitters_flag`). Warp prints a line per kernel module it loads; `quiet_warp` keeps
+still has it (`fusion_emitters_flag`, from the version in jaxlib's package metadata). Warp prints a line per kernel module it loads; `quiet_warp` keeps
 evaluation logs readable (SVLA_WARP_VERBOSE=1 brings them back).
 """
 from __future__ import annotations
@@ -26,14 +26,21 @@ def _release(version: str) -> tuple[int, ...]:
     return tuple(parts)
 
 
+def installed_jaxlib() -> str | None:
+    """The installed jaxlib's version, from its package metadata (no JAX import, so it can run before JAX
+    starts); None where jaxlib is not installed."""
+    try:
+        return metadata.version("jaxlib")
+    except metadata.PackageNotFoundError:
+        return None
+
+
 def fusion_emitters_flag(jaxlib_version: str | None = None) -> str | None:
-    """CPU_FLAG where this jaxlib's XLA still registers it, else None. Reads the installed jaxlib's
-    version from its package metadata (no JAX import, so it can run before JAX starts)."""
+    """CPU_FLAG where this jaxlib's XLA still registers it, else None. jaxlib_version: the installed one
+    (installed_jaxlib) unless given."""
+    jaxlib_version = jaxlib_version or installed_jaxlib()
     if jaxlib_version is None:
-        try:
-            jaxlib_version = metadata.version("jaxlib")
-        except metadata.PackageNotFoundError:
-            return None
+        return None
     return CPU_FLAG if _release(jaxlib_version) < FLAG_REMOVED_IN else None
 
 
@@ -42,17 +49,17 @@ def apply(jaxlib_version: str | None = None) -> None:
     backends. Where this jaxlib lacks the flag, a CPU_FLAG already in XLA_FLAGS (a script or shell from
     jaxlib 0.10) is taken out, with a warning, since XLA would abort on it. jaxlib_version: as in
     fusion_emitters_flag."""
-    flags = os.environ.get("XLA_FLAGS", "")
-    wanted = fusion_emitters_flag(jaxlib_version)
-    if wanted is None:
-        kept = [flag for flag in flags.split() if not flag.startswith("--xla_cpu_use_fusion_emitters")]
-        if len(kept) != len(flags.split()):
-            warnings.warn("XLA_FLAGS sets --xla_cpu_use_fusion_emitters, which this jaxlib "
-                          f"({jaxlib_version or metadata.version('jaxlib')}) no longer has (XLA would abort "
-                          "on it): dropped", stacklevel=2)
+    jaxlib_version = jaxlib_version or installed_jaxlib()
+    flag_name = CPU_FLAG.split("=")[0]
+    flags = os.environ.get("XLA_FLAGS", "").split()
+    if fusion_emitters_flag(jaxlib_version) is None:
+        kept = [flag for flag in flags if not flag.startswith(flag_name)]
+        if len(kept) != len(flags):
+            warnings.warn(f"XLA_FLAGS sets {flag_name}, which this jaxlib ({jaxlib_version}) no longer has "
+                          "(XLA would abort on it): dropped", stacklevel=2)
             os.environ["XLA_FLAGS"] = " ".join(kept)
-    elif "--xla_cpu_use_fusion_emitters" not in flags:
-        os.environ["XLA_FLAGS"] = (flags + " " + wanted).strip()
+    elif not any(flag.startswith(flag_name) for flag in flags):
+        os.environ["XLA_FLAGS"] = " ".join(flags + [CPU_FLAG])
 
 
 def quiet_warp() -> None:
