@@ -248,10 +248,18 @@ class Env:
                 "proprio": jnp.concatenate([eef_pos, axis_angle, gripper_qpos]),
                 "joint_pos": d.qpos[r.arm_qpos], "joint_vel": d.qvel[r.arm_dof]}
 
-    def renderer(self):
-        """The env's `render.CameraRenderer` (num_worlds, image_size, cameras), created on first use."""
+    def renderer(self, pending=None):
+        """The env's `render.CameraRenderer` (num_worlds, image_size, cameras), created on first use.
+
+        pending: a pytree (a State) whose computation may still be running; it is waited for before the
+        renderer is built. Building parses warp kernels (ast.parse), and MJX-warp's FFI callbacks of that
+        computation may parse theirs on an XLA thread at the same time: CPython 3.11 keeps one AST
+        recursion counter per interpreter, so two parses at once fail with "SystemError: AST
+        constructor recursion depth mismatch" (CPython gh-106905; seen in CI)."""
         if self._renderer is None:
             from svla_jax.sim.render import CameraRenderer
+
+            jax.block_until_ready(pending)  # a no-op on tracers (render under jit)
 
             self._renderer = CameraRenderer(self.mj_model, self.mx, self.num_worlds, self.image_size,
                                             self.cameras, self.protocol_flip, cache_static=self.render_cache)
@@ -264,7 +272,7 @@ class Env:
         in a lax.scan body after `vmap(env.step)`. With num_worlds == 1 a single unbatched state gives
         [len(cameras), image_size, image_size, 3].
         """
-        return self.renderer().render(state.data)
+        return self.renderer(pending=state).render(state.data)
 
     def success(self, state: State) -> jnp.ndarray:
         """(batch...) bool: the task's BDDL goal holds. Call on the whole batch, outside vmap."""

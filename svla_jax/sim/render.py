@@ -92,9 +92,13 @@ def _prebuild_render_kernel(warp_context, mj_model) -> None:
     """Build the context's render megakernel now, on the caller's thread.
 
     mujoco_warp otherwise builds it on the first render. That happens inside XLA's FFI callback, on one
-    of XLA's threads, and its ast.parse can fail there on Python 3.11 with "SystemError: AST constructor
-    recursion depth mismatch" (CPython gh-106905; seen in CI). The builder reads only the light count
-    from the model. Other mujoco_warp versions, without this private attribute, are left alone.
+    of XLA's threads, where its ast.parse can race another thread's: CPython 3.11 keeps one AST
+    recursion counter per interpreter, and two parses at once fail with "SystemError: AST constructor
+    recursion depth mismatch" (CPython gh-106905; seen in CI). `Env.renderer` waits for the state's
+    computation first; a parse that still lost the race (a computation dispatched earlier, say) is
+    parsed again, which is sound because each parse resets the counter when it starts. The builder
+    reads only the light count from the model. Other mujoco_warp versions, without this private
+    attribute, are left alone.
     """
     if getattr(warp_context, "_megakernel", False) is not None:
         return
@@ -102,7 +106,14 @@ def _prebuild_render_kernel(warp_context, mj_model) -> None:
 
     from mujoco.mjx.third_party.mujoco_warp._src import render as warp_render
 
-    warp_context._megakernel = warp_render._build_megakernel(SimpleNamespace(nlight=mj_model.nlight), warp_context)
+    for attempt in range(3):
+        try:
+            warp_context._megakernel = warp_render._build_megakernel(SimpleNamespace(nlight=mj_model.nlight),
+                                                                     warp_context)
+            return
+        except SystemError as error:
+            if "recursion depth mismatch" not in str(error) or attempt == 2:
+                raise
 
 
 class _Pass(NamedTuple):
