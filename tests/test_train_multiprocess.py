@@ -15,7 +15,10 @@ from train import distributed
 from model_helpers import ROOT, config_path
 
 STEPS = 2
+WORKER_DEADLINE_S = 270  # a worker still running then prints every thread's stack and exits: a hang shows where
 WORKER = """
+import faulthandler
+faulthandler.dump_traceback_later({deadline}, exit=True)
 import os, sys, json
 sys.path.insert(0, {tests!r})
 os.environ["XLA_FLAGS"] = os.environ["XLA_FLAGS"].replace("device_count=8", "device_count=2")
@@ -44,8 +47,11 @@ def losses(mesh_config, process_index: int = 0, process_count: int = 1) -> list[
     share = 8 // process_count
     local = {k: v[process_index * share:(process_index + 1) * share] for k, v in batch.items()}
     out = []
-    for _ in range(STEPS):
-        state, metrics = setup.step(state, place_on_mesh(local, setup.mesh), jax.random.PRNGKey(2))
+    for step in range(STEPS):
+        placed = place_on_mesh(local, setup.mesh)
+        if step == 0:  # as train.loop does: the processes' first collectives start together
+            distributed.compile_together(setup.step, state, placed, jax.random.PRNGKey(2), name="test_step")
+        state, metrics = setup.step(state, placed, jax.random.PRNGKey(2))
         out.append(float(metrics["loss"]))
     return out
 
@@ -57,7 +63,7 @@ def _free_port() -> int:
 
 
 def test_two_processes_give_the_loss_of_one():
-    script = WORKER.format(tests=str(ROOT / "tests"), port=_free_port())
+    script = WORKER.format(tests=str(ROOT / "tests"), port=_free_port(), deadline=WORKER_DEADLINE_S)
     env = dict(os.environ, PYTHONPATH=str(ROOT / "tests") + os.pathsep + os.environ.get("PYTHONPATH", ""))
     procs = [subprocess.Popen([sys.executable, "-c", script, str(i)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True) for i in range(2)]
@@ -66,12 +72,25 @@ def test_two_processes_give_the_loss_of_one():
     reference = reference_run(True)[2]
     results = []
     for proc in procs:
-        out, err = proc.communicate(timeout=300)
-        assert proc.returncode == 0, err[-3000:]
+        out, err = proc.communicate(timeout=WORKER_DEADLINE_S + 60)
+        assert proc.returncode == 0, err[-6000:]
         results.append(json.loads(next(l for l in out.splitlines() if l.startswith("RESULT "))[len("RESULT "):]))
     for result in results:
         np.testing.assert_allclose(result, reference, atol=1e-5, rtol=0)
     assert reference[0] != reference[1]
+
+
+def test_compile_together_leaves_the_call_nothing_to_compile():
+    compiles = []
+    jax.monitoring.register_event_duration_secs_listener(
+        lambda event, seconds, **kwargs: compiles.append(event) if "backend_compile" in event else None)
+    double = jax.jit(lambda x, k: x * k, donate_argnums=0)
+    args = (jax.numpy.arange(6.0), jax.numpy.float32(3))  # a shape no other test compiles this for
+    distributed.compile_together(double, *args, name="unused")
+    assert compiles, "compile_together compiled nothing"
+    compiles.clear()
+    np.testing.assert_array_equal(double(*args), np.arange(6.0) * 3)
+    assert not compiles
 
 
 def test_distributed_flags_must_come_together():

@@ -6,6 +6,9 @@
 
 On CPU the cross-process collectives use gloo. Each process then sees every device of the job in
 jax.devices() and its own in jax.local_devices(); it feeds its local share of each global batch.
+
+`compile_together(step, *args)` compiles a jitted function and waits until every process has compiled
+it, so that their first collectives start together (below).
 """
 from __future__ import annotations
 
@@ -49,6 +52,28 @@ def initialize(coordinator: str | None = None, num_processes: int | None = None,
     _cpu_collectives(cpu_collectives)
     jax.distributed.initialize()  # JAX reads the coordinator, process count and id from the cluster
     return jax.process_count() > 1
+
+
+def compile_together(jitted, *args, name: str, timeout_s: int = 3600) -> None:
+    """Compiles `jitted` for `args` now (the next call with them reuses the executable) and, in a
+    multi-process job, waits at a coordination-service barrier `name` until every process has compiled.
+
+    Without it the process that compiles first enters the program's first collective and waits there for
+    the others, and gloo (CPU) gives up after 30 s whatever the XLA timeout flags say: with jax 0.11 a
+    two-process job on two cores failed so ("Gloo context initialization failed: DEADLINE_EXCEEDED").
+    The barrier is gRPC, not a device collective, and waits up to `timeout_s`; `name` must be new to the job.
+    """
+    jitted.lower(*args).compile()
+    if jax.process_count() > 1:
+        # jax's coordination client: the one barrier that is no device collective (multihost_utils'
+        # and Orbax's default sync_global_devices is one, and times out in gloo the same way)
+        from jax._src import distributed as jax_distributed
+
+        client = jax_distributed.global_state.client
+        if client is None:
+            raise RuntimeError(f"{jax.process_count()} processes but no jax.distributed client: start the job "
+                               f"with train.distributed.initialize (jax.distributed.initialize)")
+        client.wait_at_barrier(name, timeout_in_ms=int(timeout_s * 1000))
 
 
 def _cpu_collectives(name: str) -> None:

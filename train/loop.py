@@ -35,6 +35,7 @@ from svla_jax import optim, sharding
 from svla_jax.checkpoint import Checkpoints
 from svla_jax.models.policy import SemanticVLA, SemanticVLAConfig, example_batch, init_params
 from svla_jax.trainable import trainable_mask
+from train import distributed
 from train.metrics_log import MetricsLogger
 from train.state import TrainState, create_state, merge_params, resolve_dtype, split_params
 from train.step import jit_train_step, make_train_step
@@ -255,6 +256,8 @@ def train(config, workdir: str | pathlib.Path, *, batches: Callable[[int], Itera
         pending = None
         for step in range(start, num_steps):
             batch = place_on_mesh(next(iterator), setup.mesh)
+            if step == start:
+                distributed.compile_together(setup.step, state, batch, rng, name=f"svla_train_step_{start}")
             state, metrics = setup.step(state, batch, rng)
             if pending is not None:
                 finish(*pending, None)  # never stops: a stopping step is finished at once (below)
