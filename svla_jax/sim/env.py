@@ -260,7 +260,6 @@ class Env:
             from svla_jax.sim.render import CameraRenderer
 
             jax.block_until_ready(pending)  # a no-op on tracers (render under jit)
-
             self._renderer = CameraRenderer(self.mj_model, self.mx, self.num_worlds, self.image_size,
                                             self.cameras, self.protocol_flip, cache_static=self.render_cache)
         return self._renderer
