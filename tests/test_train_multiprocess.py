@@ -82,15 +82,22 @@ def test_two_processes_give_the_loss_of_one():
 
 def test_compile_together_leaves_the_call_nothing_to_compile():
     compiles = []
-    jax.monitoring.register_event_duration_secs_listener(
-        lambda event, seconds, **kwargs: compiles.append(event) if "backend_compile" in event else None)
+
+    def count(event, seconds, **kwargs):  # fires also for a persistent-cache hit
+        if "backend_compile" in event:
+            compiles.append(event)
+
     double = jax.jit(lambda x, k: x * k, donate_argnums=0)
-    args = (jax.numpy.arange(6.0), jax.numpy.float32(3))  # a shape no other test compiles this for
-    distributed.compile_together(double, *args, name="unused")
-    assert compiles, "compile_together compiled nothing"
-    compiles.clear()
-    np.testing.assert_array_equal(double(*args), np.arange(6.0) * 3)
-    assert not compiles
+    args = (jax.numpy.arange(6.0), jax.numpy.float32(3))
+    jax.monitoring.register_event_duration_secs_listener(count)
+    try:
+        distributed.compile_together(double, *args, name="unused")
+        assert compiles, "compile_together compiled nothing"
+        compiles.clear()
+        np.testing.assert_array_equal(double(*args), np.arange(6.0) * 3)
+        assert not compiles
+    finally:
+        jax.monitoring.unregister_event_duration_listener(count)  # the rest of the session's compiles are not ours
 
 
 def test_distributed_flags_must_come_together():

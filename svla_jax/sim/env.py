@@ -252,10 +252,8 @@ class Env:
         """The env's `render.CameraRenderer` (num_worlds, image_size, cameras), created on first use.
 
         pending: a pytree (a State) whose computation may still be running; it is waited for before the
-        renderer is built. Building parses warp kernels (ast.parse), and MJX-warp's FFI callbacks of that
-        computation may parse theirs on an XLA thread at the same time: CPython 3.11 keeps one AST
-        recursion counter per interpreter, so two parses at once fail with "SystemError: AST
-        constructor recursion depth mismatch" (CPython gh-106905; seen in CI)."""
+        renderer is built, since that computation's MJX-warp callbacks may parse warp kernels on an XLA
+        thread while the build parses its own (a CPython 3.11 race: `render._prebuild_render_kernel`)."""
         if self._renderer is None:
             from svla_jax.sim.render import CameraRenderer
 
