@@ -98,6 +98,9 @@ case "$part" in
       # PROBE_VLOG=1: XLA logs each command buffer update (how many allocations moved, how many commands
       # were re-recorded and how long it took) into the mode's log
       vlog=""; [ -n "${PROBE_VLOG:-}" ] && vlog="TF_CPP_MIN_LOG_LEVEL=0 TF_CPP_VMODULE=command_buffer_thunk=3,command_buffer_cmd=1"
+      # first the host cost per jitted argument under the same flags (bench/dispatch_cost.py, ~10 s)
+      XLA_FLAGS="$flags" timeout 60 python -m bench.dispatch_cost --out "$OUT/dispatch_cost_$mode.jsonl" \
+        > /dev/null 2>&1 || echo "dispatch_cost $mode failed" >> "$OUT/status.txt"
       env $vlog XLA_FLAGS="$flags" timeout 200 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn \
         --batches 1 --runs 50 --projections "${PROBE_PROJECTIONS:-separate,fused}" --pack-vectors "${PROBE_PACK:-no}" \
         ${PROBE_CACHE:+--cache-instruction} --profile "/root/prof_$mode" \
