@@ -21,11 +21,16 @@ venv: $(VENV)/.installed
 demo: venv
 	$(VPY) -m train.demo --workdir runs/demo
 
-# Physics (MJX) tests run in their own process with XLA's optimisations on (see tests/conftest.py).
+# Physics (MJX) tests run in their own session with XLA's optimisations on (see tests/conftest.py).
+# Each session spreads its test files over TEST_WORKERS processes (pytest-xdist; a file's tests stay
+# in one process, for its module fixtures): most tests are bound by one core's XLA compiles, so two
+# workers on the 2-core CI machine take the suite from ~24 to ~15 min. TEST_WORKERS=0 runs serially.
 SIM_TESTS := $(wildcard tests/test_sim_*.py)
+TEST_WORKERS ?= 2
+PYTEST := $(VPY) -m pytest --durations=15 -n $(TEST_WORKERS) --dist loadfile
 test: venv
-	$(VPY) -m pytest tests --durations=15 $(addprefix --ignore=,$(SIM_TESTS))
-	$(if $(SIM_TESTS),SVLA_XLA_OPTIMIZE=1 $(VPY) -m pytest --durations=15 $(SIM_TESTS))
+	$(PYTEST) tests $(addprefix --ignore=,$(SIM_TESTS))
+	$(if $(SIM_TESTS),SVLA_XLA_OPTIMIZE=1 $(PYTEST) $(SIM_TESTS))
 
 stats: venv
 	for c in semanticvla semanticvla_lite openvla_oft; do $(VPY) -m bench.model_stats --config configs/$$c.py; done

@@ -121,12 +121,16 @@ def build_scene(suite: str, task_id: int, cache_dir=None) -> pathlib.Path:
             raise ValueError(f"{task.init_states_path}: initial states of shape {init_states.shape}, "
                              f"expected (N, {expected}) = (N, 1 + nq + nv)")
         out.mkdir(parents=True, exist_ok=True)
-        tmp = out / "model.mjb.tmp"
-        mujoco.mj_saveModel(mj_model, str(tmp))
-        tmp.replace(out / "model.mjb")
-        np.save(out / "init_states.npy", init_states)
-        (out / "meta.json.tmp").write_text(json.dumps(meta, indent=1))
-        (out / "meta.json.tmp").replace(out / "meta.json")  # written last: marks the entry complete
+        # each file is written under a name of this process's own, then renamed: processes that build
+        # the same entry at once (test workers, evaluation workers) never read or write a partial file
+        suffix = f".tmp{os.getpid()}"
+        mujoco.mj_saveModel(mj_model, str(out / f"model.mjb{suffix}"))
+        (out / f"model.mjb{suffix}").replace(out / "model.mjb")
+        with open(out / f"init_states.npy{suffix}", "wb") as f:
+            np.save(f, init_states)
+        (out / f"init_states.npy{suffix}").replace(out / "init_states.npy")
+        (out / f"meta.json{suffix}").write_text(json.dumps(meta, indent=1))
+        (out / f"meta.json{suffix}").replace(out / "meta.json")  # written last: marks the entry complete
     finally:
         control_env.close()
     return out
