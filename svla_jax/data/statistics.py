@@ -27,11 +27,11 @@ import hashlib
 import json
 import os
 import pathlib
-import tempfile
 from typing import Mapping
 
 import numpy as np
 
+from svla_jax.atomic_file import atomic_path
 from svla_jax.data.errors import StatisticsError
 from svla_jax.data.features import ACTION_DIM, STATE_DIM
 from svla_jax.data.gripper import gripper_to_open_fraction
@@ -114,16 +114,8 @@ def default_cache_dir() -> pathlib.Path:
 
 
 def _write_json_atomically(path: pathlib.Path, content: dict) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, temp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as handle:
-            json.dump(content, handle, indent=1)
-        os.replace(temp, path)
-    except BaseException:
-        if os.path.exists(temp):
-            os.unlink(temp)
-        raise
+    with atomic_path(path) as temp, open(temp, "w") as handle:
+        json.dump(content, handle, indent=1)
 
 
 def dataset_statistics(location, *, cache_dir: str | os.PathLike | None = None, table=None) -> dict:

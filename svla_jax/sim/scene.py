@@ -15,6 +15,7 @@ import pathlib
 
 import numpy as np
 
+from svla_jax.atomic_file import atomic_path
 from svla_jax.sim import bddl_goal
 from svla_jax.sim.libero_reference import make_reference_env
 from svla_jax.sim.tasks import TaskInfo, get_task
@@ -120,17 +121,14 @@ def build_scene(suite: str, task_id: int, cache_dir=None) -> pathlib.Path:
         if init_states.ndim != 2 or init_states.shape[1] != expected:
             raise ValueError(f"{task.init_states_path}: initial states of shape {init_states.shape}, "
                              f"expected (N, {expected}) = (N, 1 + nq + nv)")
-        out.mkdir(parents=True, exist_ok=True)
-        # each file is written under a name of this process's own, then renamed: processes that build
-        # the same entry at once (test workers, evaluation workers) never read or write a partial file
-        suffix = f".tmp{os.getpid()}"
-        mujoco.mj_saveModel(mj_model, str(out / f"model.mjb{suffix}"))
-        (out / f"model.mjb{suffix}").replace(out / "model.mjb")
-        with open(out / f"init_states.npy{suffix}", "wb") as f:
-            np.save(f, init_states)
-        (out / f"init_states.npy{suffix}").replace(out / "init_states.npy")
-        (out / f"meta.json{suffix}").write_text(json.dumps(meta, indent=1))
-        (out / f"meta.json{suffix}").replace(out / "meta.json")  # written last: marks the entry complete
+        # each file whole or not at all (svla_jax.atomic_file): processes that build the same entry at
+        # once (test workers, evaluation workers) never read or write a partial file
+        with atomic_path(out / "model.mjb") as temp:
+            mujoco.mj_saveModel(mj_model, str(temp))
+        with atomic_path(out / "init_states.npy") as temp, open(temp, "wb") as handle:
+            np.save(handle, init_states)
+        with atomic_path(out / "meta.json") as temp:  # written last: marks the entry complete
+            temp.write_text(json.dumps(meta, indent=1))
     finally:
         control_env.close()
     return out
