@@ -1,5 +1,6 @@
-"""The training loop on a generated dataset: convergence and logs; SIGKILL + resume equals a straight run;
-a corrupt checkpoint falls back to the previous one; a NaN loss stops the run naming the step."""
+"""The training loop on a generated dataset: convergence and logs; SIGKILL + resume and SIGTERM + resume
+equal a straight run; a corrupt checkpoint falls back to the previous one; a NaN loss stops the run naming
+the step."""
 import json
 import os
 import pathlib
@@ -136,6 +137,61 @@ def test_corrupt_checkpoint_falls_back_to_the_previous(long_run, killed_and_resu
     b = _params(result.state)
     for path, value in straight_params.items():  # step 6 redone from checkpoint 5 gives the same params again
         np.testing.assert_allclose(b[path], value, atol=1e-6, rtol=0, err_msg="/".join(path))
+
+
+TERM_SCRIPT = """
+import os, signal, sys
+sys.path.insert(0, {tests!r})
+import conftest  # same XLA flags and compile cache as the test process
+import svla_jax.data.placement as placement
+from train import main
+place, calls = placement.place_on_mesh, []
+def place_and_signal(batch, mesh):
+    calls.append(1)
+    if len(calls) == 4:  # the batch of step 3: SIGTERM arrives while steps are in flight
+        os.kill(os.getpid(), signal.SIGTERM)
+    return place(batch, mesh)
+placement.place_on_mesh = place_and_signal  # no callbacks: the loop's pipelined path, as a user runs it
+sys.exit(main.main({argv!r}))
+"""
+
+
+def test_sigterm_saves_the_step_in_flight_then_resume_equals_straight_run(data_dir, long_run, tmp_path):
+    straight_dir, _, straight_params = long_run
+    extra = {"train.num_steps": 6, "checkpoint.every_steps": 1000}  # no checkpoint is due before the end
+    overrides = _overrides(data_dir, straight_dir.parent / "cache", **extra)
+    workdir = tmp_path / "preempted"
+    argv = ["--config", config_path("semanticvla"), "--workdir", str(workdir), "--no_progress"] + \
+        [f"--config.{o}" for o in overrides]
+    proc = subprocess.run([sys.executable, "-c", TERM_SCRIPT.format(tests=str(ROOT / "tests"), argv=argv)],
+                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 128 + signal.SIGTERM, proc.stderr[-3000:]
+    assert "SIGTERM: stopped after step 4, saved as checkpoint 4" in proc.stdout, proc.stdout[-3000:]
+    assert sorted(p.name for p in (workdir / "checkpoints").iterdir()) == ["4"]
+    assert [r["step"] for r in read_metrics(workdir / "metrics.jsonl")] == [0, 1, 2, 3]
+    messages = []
+    resumed = loop.train(load_config(config_path("semanticvla"), overrides), workdir, progress=False,
+                         report=messages.append)
+    assert resumed.start_step == 4 and resumed.stop_signal is None, messages
+    b = _params(resumed.state)
+    for path, value in straight_params.items():
+        np.testing.assert_allclose(b[path], value, atol=1e-6, rtol=0, err_msg="/".join(path))
+
+
+def test_second_ctrl_c_quits_at_once_and_handlers_are_restored():
+    from train.stop_request import StopRequest
+
+    before = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    messages = []
+    with StopRequest(messages.append) as stop:
+        assert not stop.requested(1)
+        os.kill(os.getpid(), signal.SIGINT)
+        assert stop.requested(2) and stop.signal_name == "SIGINT" and "SIGINT received" in messages[0]
+        os.kill(os.getpid(), signal.SIGTERM)  # a later SIGTERM changes nothing
+        assert stop.signal_name == "SIGINT" and len(messages) == 1
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGINT)
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == before
 
 
 def test_nan_loss_stops_the_run_and_keeps_the_last_good_checkpoint(data_dir, tmp_path):

@@ -1,5 +1,6 @@
 """Two processes on localhost (jax.distributed, coordinator 127.0.0.1), each feeding its half of the global
-batch to a (data 2, fsdp 2) mesh over their 4 devices, give the losses of one device; flag errors."""
+batch to a (data 2, fsdp 2) mesh over their 4 devices, give the losses of one device; a SIGTERM to one of
+them stops both after the same step, with one checkpoint of it; flag errors."""
 import json
 import os
 import socket
@@ -78,6 +79,52 @@ def test_two_processes_give_the_loss_of_one():
     for result in results:
         np.testing.assert_allclose(result, reference, atol=1e-5, rtol=0)
     assert reference[0] != reference[1]
+
+
+PREEMPTED_WORKER = """
+import faulthandler
+faulthandler.dump_traceback_later({deadline}, exit=True)
+import os, signal, sys, json
+sys.path.insert(0, {tests!r})
+os.environ["XLA_FLAGS"] = os.environ["XLA_FLAGS"].replace("device_count=8", "device_count=2")
+import conftest
+import jax
+from train import distributed, loop
+from svla_jax.config_loader import load_config
+from svla_jax.models.policy import SemanticVLAConfig, example_batch
+from model_helpers import config_path
+index = int(sys.argv[1])
+assert distributed.initialize("127.0.0.1:{port}", 2, index)
+config = load_config(config_path("semanticvla"), ["mesh.data=2", "mesh.fsdp=2", "train.num_steps=8",
+                                                  "train.global_batch_size=8", "checkpoint.every_steps=1000"])
+batch = jax.device_get(example_batch(SemanticVLAConfig.from_dict(config.model), 8, config.prompt_len,
+                                     config.text_len, key=jax.random.PRNGKey(1)))
+local = {{k: v[index * 4:(index + 1) * 4] for k, v in batch.items()}}
+def batches(start):
+    for step in range(start, 10**6):
+        if index == 1 and step == 2:  # only process 1 is preempted
+            os.kill(os.getpid(), signal.SIGTERM)
+        yield local
+result = loop.train(config, {workdir!r}, batches=batches, progress=False)
+print("RESULT " + json.dumps({{"signal": result.stop_signal, "steps": len(result.losses)}}), flush=True)
+"""
+
+
+def test_sigterm_to_one_process_stops_both_after_the_same_step(tmp_path):
+    workdir = tmp_path / "run"
+    script = PREEMPTED_WORKER.format(tests=str(ROOT / "tests"), port=_free_port(), deadline=WORKER_DEADLINE_S,
+                                     workdir=str(workdir))
+    env = dict(os.environ, PYTHONPATH=str(ROOT / "tests") + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    procs = [subprocess.Popen([sys.executable, "-c", script, str(i)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for i in range(2)]
+    results = []
+    for proc in procs:
+        out, err = proc.communicate(timeout=WORKER_DEADLINE_S + 60)
+        assert proc.returncode == 0, err[-6000:]
+        results.append(json.loads(next(l for l in out.splitlines() if l.startswith("RESULT "))[len("RESULT "):]))
+    assert results[0] == results[1] and results[0]["signal"] == "SIGTERM", results
+    assert 3 <= results[0]["steps"] < 8, results  # stopped early, after the step the processes agreed on
+    assert sorted(p.name for p in (workdir / "checkpoints").iterdir()) == [str(results[0]["steps"])]
 
 
 def test_compile_together_leaves_the_call_nothing_to_compile():

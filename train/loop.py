@@ -15,7 +15,8 @@ Resuming: when <workdir>/checkpoints has a readable step, the state, the frozen 
 side (statistics, tokenizers) come from it and the data iterator restarts at that step, so the run
 continues the same loss curve (the batch of step s is a function of (seed, s, process)).
 A non-finite loss stops the run (NonFiniteLossError naming the step); nothing is saved after it, so
-the last good checkpoint stays the latest.
+the last good checkpoint stays the latest. SIGTERM or Ctrl-C ends the run after the step in flight, with
+a checkpoint of that step (train/stop_request.py); TrainResult.stop_signal names the signal.
 """
 from __future__ import annotations
 
@@ -39,6 +40,7 @@ from train import distributed
 from train.metrics_log import MetricsLogger
 from train.state import TrainState, create_state, merge_params, resolve_dtype, split_params
 from train.step import jit_train_step, make_train_step
+from train.stop_request import StopRequest
 
 DERIVED_DATA_FIELDS = ("image_size", "chunk_size", "prompt_len", "text_len", "batch_size", "seed")
 
@@ -161,6 +163,7 @@ class TrainResult:
     start_step: int  # where this run began (0, or the restored checkpoint's step)
     losses: list[float]  # of this run's steps
     workdir: pathlib.Path
+    stop_signal: str | None = None  # 'SIGTERM' / 'SIGINT' when a signal ended the run (its step was saved)
 
 
 def train(config, workdir: str | pathlib.Path, *, batches: Callable[[int], Iterator[dict]] | None = None,
@@ -226,9 +229,10 @@ def train(config, workdir: str | pathlib.Path, *, batches: Callable[[int], Itera
     def checkpoint_due(done: int) -> bool:
         return done % every == 0 or done == num_steps
 
-    def finish(step: int, metrics, state) -> bool:
-        """The host side of a dispatched step: check, log, callbacks, checkpoint. True: stop. `state` is
-        the state after `step`, or None for a step finished late (no callbacks, no checkpoint due)."""
+    def finish(step: int, metrics, state, save: bool = False) -> bool:
+        """The host side of a dispatched step: check, log, callbacks, checkpoint (when due or `save`).
+        True: stop. `state` is the state after `step`, or None for a step finished late (no callbacks, no
+        checkpoint due)."""
         metrics = {k: float(v) for k, v in jax.device_get(metrics).items()}
         if not math.isfinite(metrics["loss"]):
             checkpoints.wait()
@@ -240,13 +244,14 @@ def train(config, workdir: str | pathlib.Path, *, batches: Callable[[int], Itera
         logger.log(step, metrics)
         done = step + 1
         stop = any([bool(callback(done, state, metrics)) for callback in callbacks])
-        if checkpoint_due(done) or stop:
+        if checkpoint_due(done) or stop or save:
             checkpoints.save(done, {"step": state.step, "trainable": state.trainable, "opt_state": state.opt_state},
                              merge_params(state.trainable, state.frozen), assets_dir)
         if stop:
             report(f"stopped by a callback after step {done}")
         return stop
 
+    stop_request, stop_signal = StopRequest(report), None
     try:
         # A step's metrics are read after the next step is dispatched, so the host's work (reading them,
         # logging, the next batch) overlaps the device's instead of idling it between steps. A step that
@@ -254,19 +259,26 @@ def train(config, workdir: str | pathlib.Path, *, batches: Callable[[int], Itera
         # dispatch (the next step donates this step's state). A non-finite loss found one step late has
         # only reached an unsaved state: the last checkpoint saved is still a good one.
         pending = None
-        for step in range(start, num_steps):
-            batch = place_on_mesh(next(iterator), setup.mesh)
-            if step == start:
-                distributed.compile_together(setup.step, state, batch, rng, name=f"svla_train_step_{start}")
-            state, metrics = setup.step(state, batch, rng)
-            if pending is not None:
-                finish(*pending, None)  # never stops: a stopping step is finished at once (below)
-                pending = None
-            if callbacks or checkpoint_due(step + 1):
-                if finish(step, metrics, state):
+        with stop_request:
+            for step in range(start, num_steps):
+                batch = place_on_mesh(next(iterator), setup.mesh)
+                if step == start:
+                    distributed.compile_together(setup.step, state, batch, rng, name=f"svla_train_step_{start}")
+                state, metrics = setup.step(state, batch, rng)
+                if pending is not None:
+                    finish(*pending, None)  # never stops: a stopping step is finished at once (below)
+                    pending = None
+                if stop_request.requested(step + 1):
+                    finish(step, metrics, state, save=True)
+                    stop_signal = stop_request.signal_name
+                    report(f"{stop_signal}: stopped after step {step + 1}, saved as checkpoint "
+                           f"{step + 1} in {checkpoints.directory}; rerun the same command to resume")
                     break
-            else:
-                pending = (step, metrics)
+                if callbacks or checkpoint_due(step + 1):
+                    if finish(step, metrics, state):
+                        break
+                else:
+                    pending = (step, metrics)
     finally:
         checkpoints.close()
         curve = logger.close()
@@ -274,4 +286,4 @@ def train(config, workdir: str | pathlib.Path, *, batches: Callable[[int], Itera
             pipeline.close()
     if curve is not None:
         report(f"training curve: {curve}")
-    return TrainResult(state, start, losses, workdir)
+    return TrainResult(state, start, losses, workdir, stop_signal)

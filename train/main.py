@@ -7,8 +7,10 @@ Trains the config to config.train.num_steps, writing DIR/checkpoints/<step>/{tra
 DIR/metrics.jsonl, DIR/tensorboard/ and DIR/training_curve.png. Rerunning the same command in the same
 DIR resumes from the latest good checkpoint. `--config.init_from=PORT_DIR` starts from a checkpoint made
 by `python -m svla_jax.port`. Multi-host: give the three process flags on every host, or none of them
-under SLURM / Open MPI / a TPU pod (detected from the environment). Exit status 0 on success, 1 when
-the loss became NaN / inf (the message names the step), 2 on a usage error.
+under SLURM / Open MPI / a TPU pod (detected from the environment). SIGTERM (preemption) or Ctrl-C
+stops the run after the step in flight and saves a checkpoint of it; a second Ctrl-C quits at once.
+Exit status 0 on success, 1 when the loss became NaN / inf (the message names the step), 2 on a usage
+error, 128 + the signal number (143 SIGTERM, 130 SIGINT) when a signal stopped the run.
 
 Examples:
     python -m train.main --config configs/semanticvla.py --workdir runs/svla \\
@@ -19,6 +21,7 @@ Examples:
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 
 from svla_jax.config_loader import ConfigError, load_config, split_config_args
@@ -50,10 +53,16 @@ def main(argv: list[str] | None = None) -> int:
     from train.loop import NonFiniteLossError, train
 
     try:
-        train(config, args.workdir, progress=not args.no_progress)
+        result = train(config, args.workdir, progress=not args.no_progress)
     except NonFiniteLossError as error:
         print(f"error: {error}", file=sys.stderr, flush=True)
         return 1
+    except KeyboardInterrupt:  # the second Ctrl-C: the step in flight was not saved
+        print(f"interrupted: the latest checkpoint in {args.workdir}/checkpoints is kept; rerun the same "
+              f"command to resume from it", file=sys.stderr, flush=True)
+        return 128 + int(signal.SIGINT)
+    if result.stop_signal is not None:
+        return 128 + int(signal.Signals[result.stop_signal])
     return 0
 
 
