@@ -92,15 +92,28 @@ def _params(state):
     return {k: np.asarray(v) for k, v in traverse_util.flatten_dict(jax.device_get(state.trainable)).items()}
 
 
+def _assert_params_equal(state, expected):
+    """state's trainable parameters equal `expected` (a _params dict) within 1e-6."""
+    params = _params(state)
+    for path, value in expected.items():
+        np.testing.assert_allclose(params[path], value, atol=1e-6, rtol=0, err_msg="/".join(path))
+
+
+def _run_cli(script: str, workdir, overrides) -> subprocess.CompletedProcess:
+    """`script` (a template over {tests} and {argv}, ending in main.main(argv)) run in a fresh process:
+    python -m train.main's argv for the tiny config with `overrides`, in `workdir`."""
+    argv = ["--config", config_path("semanticvla"), "--workdir", str(workdir), "--no_progress"] + \
+        [f"--config.{o}" for o in overrides]
+    return subprocess.run([sys.executable, "-c", script.format(tests=str(ROOT / "tests"), argv=argv)], cwd=ROOT,
+                          capture_output=True, text=True, timeout=300)
+
+
 @pytest.fixture(scope="module")
 def killed_and_resumed(data_dir, long_run, tmp_path_factory):
     root = tmp_path_factory.mktemp("resume")
     extra = {"train.num_steps": 6, "checkpoint.every_steps": 1, "checkpoint.keep_last": 10}
     overrides = _overrides(data_dir, long_run[0].parent / "cache", **extra)
-    argv = ["--config", config_path("semanticvla"), "--workdir", str(root / "killed"), "--no_progress"] + \
-        [f"--config.{o}" for o in overrides]
-    script = KILL_SCRIPT.format(tests=str(ROOT / "tests"), argv=argv)
-    proc = subprocess.run([sys.executable, "-c", script], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    proc = _run_cli(KILL_SCRIPT, root / "killed", overrides)
     assert proc.returncode == -signal.SIGKILL, proc.stderr[-3000:]
     messages = []
     config = load_config(config_path("semanticvla"), overrides)
@@ -112,10 +125,8 @@ def test_sigkill_then_resume_equals_straight_run(long_run, killed_and_resumed):
     straight_dir, _, straight_params = long_run
     workdir, _, resumed, messages = killed_and_resumed
     assert 1 <= resumed.start_step <= 3 and any("resuming from checkpoint step" in m for m in messages)
-    b = _params(resumed.state)
-    assert straight_params.keys() == b.keys()
-    for path, value in straight_params.items():
-        np.testing.assert_allclose(b[path], value, atol=1e-6, rtol=0, err_msg="/".join(path))
+    assert straight_params.keys() == _params(resumed.state).keys()
+    _assert_params_equal(resumed.state, straight_params)
     curve = lambda d: [r["loss"] for r in read_metrics(d / "metrics.jsonl")][:6]
     np.testing.assert_allclose(curve(workdir), curve(straight_dir), atol=1e-6, rtol=0)
 
@@ -134,9 +145,7 @@ def test_corrupt_checkpoint_falls_back_to_the_previous(long_run, killed_and_resu
     assert any("checkpoint step 6" in m and "corrupt" in m for m in messages), messages
     assert any("partial" in m and "7.orbax-checkpoint-tmp-123" in m for m in messages), messages
     assert result.start_step == 5 and (workdir / "checkpoints" / "6.corrupt").is_dir()
-    b = _params(result.state)
-    for path, value in straight_params.items():  # step 6 redone from checkpoint 5 gives the same params again
-        np.testing.assert_allclose(b[path], value, atol=1e-6, rtol=0, err_msg="/".join(path))
+    _assert_params_equal(result.state, straight_params)  # step 6 redone from checkpoint 5: the same params again
 
 
 TERM_SCRIPT = """
@@ -161,10 +170,7 @@ def test_sigterm_saves_the_step_in_flight_then_resume_equals_straight_run(data_d
     extra = {"train.num_steps": 6, "checkpoint.every_steps": 1000}  # no checkpoint is due before the end
     overrides = _overrides(data_dir, straight_dir.parent / "cache", **extra)
     workdir = tmp_path / "preempted"
-    argv = ["--config", config_path("semanticvla"), "--workdir", str(workdir), "--no_progress"] + \
-        [f"--config.{o}" for o in overrides]
-    proc = subprocess.run([sys.executable, "-c", TERM_SCRIPT.format(tests=str(ROOT / "tests"), argv=argv)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    proc = _run_cli(TERM_SCRIPT, workdir, overrides)
     assert proc.returncode == 128 + signal.SIGTERM, proc.stderr[-3000:]
     assert "SIGTERM: stopped after step 4, saved as checkpoint 4" in proc.stdout, proc.stdout[-3000:]
     assert sorted(p.name for p in (workdir / "checkpoints").iterdir()) == ["4"]
@@ -173,9 +179,7 @@ def test_sigterm_saves_the_step_in_flight_then_resume_equals_straight_run(data_d
     resumed = loop.train(load_config(config_path("semanticvla"), overrides), workdir, progress=False,
                          report=messages.append)
     assert resumed.start_step == 4 and resumed.stop_signal is None, messages
-    b = _params(resumed.state)
-    for path, value in straight_params.items():
-        np.testing.assert_allclose(b[path], value, atol=1e-6, rtol=0, err_msg="/".join(path))
+    _assert_params_equal(resumed.state, straight_params)
 
 
 def test_second_ctrl_c_quits_at_once_and_handlers_are_restored():

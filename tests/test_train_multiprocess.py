@@ -17,7 +17,8 @@ from model_helpers import ROOT, config_path
 
 STEPS = 2
 WORKER_DEADLINE_S = 270  # a worker still running then prints every thread's stack and exits: a hang shows where
-WORKER = """
+# every worker script begins so: process sys.argv[1] of 2, with 2 of the 4 devices
+WORKER_PREAMBLE = """
 import faulthandler
 faulthandler.dump_traceback_later({deadline}, exit=True)
 import os, sys, json
@@ -27,6 +28,8 @@ import conftest  # XLA flags (2 devices per process here) and the compile cache
 import jax
 from train import distributed
 assert distributed.initialize("127.0.0.1:{port}", 2, int(sys.argv[1]))
+"""
+WORKER = """
 import test_train_multiprocess as t
 print("RESULT " + json.dumps(t.losses({{"data": 2, "fsdp": 2}}, jax.process_index(), jax.process_count())), flush=True)
 """
@@ -63,38 +66,42 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_two_processes_give_the_loss_of_one():
-    script = WORKER.format(tests=str(ROOT / "tests"), port=_free_port(), deadline=WORKER_DEADLINE_S)
+def _start_workers(body: str, **fields) -> list[subprocess.Popen]:
+    """Two processes of one jax.distributed job running WORKER_PREAMBLE + body (formatted with fields)."""
+    script = (WORKER_PREAMBLE + body).format(tests=str(ROOT / "tests"), port=_free_port(),
+                                             deadline=WORKER_DEADLINE_S, **fields)
     env = dict(os.environ, PYTHONPATH=str(ROOT / "tests") + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    procs = [subprocess.Popen([sys.executable, "-c", script, str(i)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True) for i in range(2)]
-    from test_train_step import reference_run  # the same 2 steps on 1 device (cached across the test files)
+    return [subprocess.Popen([sys.executable, "-c", script, str(i)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True) for i in range(2)]
 
-    reference = reference_run(True)[2]
+
+def _results(procs: list[subprocess.Popen]) -> list:
+    """Each worker's RESULT line (JSON), once every worker has exited 0."""
     results = []
     for proc in procs:
         out, err = proc.communicate(timeout=WORKER_DEADLINE_S + 60)
         assert proc.returncode == 0, err[-6000:]
         results.append(json.loads(next(l for l in out.splitlines() if l.startswith("RESULT "))[len("RESULT "):]))
-    for result in results:
+    return results
+
+
+def test_two_processes_give_the_loss_of_one():
+    procs = _start_workers(WORKER)
+    from test_train_step import reference_run  # the same 2 steps on 1 device (cached across the test files)
+
+    reference = reference_run(True)[2]
+    for result in _results(procs):
         np.testing.assert_allclose(result, reference, atol=1e-5, rtol=0)
     assert reference[0] != reference[1]
 
 
 PREEMPTED_WORKER = """
-import faulthandler
-faulthandler.dump_traceback_later({deadline}, exit=True)
-import os, signal, sys, json
-sys.path.insert(0, {tests!r})
-os.environ["XLA_FLAGS"] = os.environ["XLA_FLAGS"].replace("device_count=8", "device_count=2")
-import conftest
-import jax
-from train import distributed, loop
+import signal
+from train import loop
 from svla_jax.config_loader import load_config
 from svla_jax.models.policy import SemanticVLAConfig, example_batch
 from model_helpers import config_path
 index = int(sys.argv[1])
-assert distributed.initialize("127.0.0.1:{port}", 2, index)
 config = load_config(config_path("semanticvla"), ["mesh.data=2", "mesh.fsdp=2", "train.num_steps=8",
                                                   "train.global_batch_size=8", "checkpoint.every_steps=1000"])
 batch = jax.device_get(example_batch(SemanticVLAConfig.from_dict(config.model), 8, config.prompt_len,
@@ -112,16 +119,7 @@ print("RESULT " + json.dumps({{"signal": result.stop_signal, "steps": len(result
 
 def test_sigterm_to_one_process_stops_both_after_the_same_step(tmp_path):
     workdir = tmp_path / "run"
-    script = PREEMPTED_WORKER.format(tests=str(ROOT / "tests"), port=_free_port(), deadline=WORKER_DEADLINE_S,
-                                     workdir=str(workdir))
-    env = dict(os.environ, PYTHONPATH=str(ROOT / "tests") + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    procs = [subprocess.Popen([sys.executable, "-c", script, str(i)], cwd=ROOT, env=env, stdout=subprocess.PIPE,
-                              stderr=subprocess.PIPE, text=True) for i in range(2)]
-    results = []
-    for proc in procs:
-        out, err = proc.communicate(timeout=WORKER_DEADLINE_S + 60)
-        assert proc.returncode == 0, err[-6000:]
-        results.append(json.loads(next(l for l in out.splitlines() if l.startswith("RESULT "))[len("RESULT "):]))
+    results = _results(_start_workers(PREEMPTED_WORKER, workdir=str(workdir)))
     assert results[0] == results[1] and results[0]["signal"] == "SIGTERM", results
     assert 3 <= results[0]["steps"] < 8, results  # stopped early, after the step the processes agreed on
     assert sorted(p.name for p in (workdir / "checkpoints").iterdir()) == [str(results[0]["steps"])]
