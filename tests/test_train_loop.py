@@ -93,8 +93,9 @@ def _params(state):
 
 
 def _assert_params_equal(state, expected):
-    """state's trainable parameters equal `expected` (a _params dict) within 1e-6."""
+    """state's trainable parameters are those of `expected` (a _params dict), equal within 1e-6."""
     params = _params(state)
+    assert params.keys() == expected.keys()
     for path, value in expected.items():
         np.testing.assert_allclose(params[path], value, atol=1e-6, rtol=0, err_msg="/".join(path))
 
@@ -125,7 +126,6 @@ def test_sigkill_then_resume_equals_straight_run(long_run, killed_and_resumed):
     straight_dir, _, straight_params = long_run
     workdir, _, resumed, messages = killed_and_resumed
     assert 1 <= resumed.start_step <= 3 and any("resuming from checkpoint step" in m for m in messages)
-    assert straight_params.keys() == _params(resumed.state).keys()
     _assert_params_equal(resumed.state, straight_params)
     curve = lambda d: [r["loss"] for r in read_metrics(d / "metrics.jsonl")][:6]
     np.testing.assert_allclose(curve(workdir), curve(straight_dir), atol=1e-6, rtol=0)
