@@ -13,6 +13,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from svla_jax.models.layer_norm import LayerNorm
 from svla_jax.models.lora import Dense
 
 HEAD_KINDS = ("sa_coupler", "single")
@@ -24,7 +25,7 @@ class ResidualBlock(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        h = nn.LayerNorm(dtype=self.dtype, epsilon=1e-5, name="ln")(x)
+        h = LayerNorm(dtype=self.dtype, epsilon=1e-5, name="ln")(x)
         return x + nn.relu(Dense(x.shape[-1], dtype=self.dtype, name="fc")(h))
 
 
@@ -36,11 +37,11 @@ class MLPResNet(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        x = nn.LayerNorm(dtype=self.dtype, epsilon=1e-5, name="layer_norm1")(x)
+        x = LayerNorm(dtype=self.dtype, epsilon=1e-5, name="layer_norm1")(x)
         x = nn.relu(Dense(self.hidden, dtype=self.dtype, name="fc1")(x))
         for i in range(self.num_blocks):
             x = ResidualBlock(self.dtype, name=f"mlp_resnet_blocks_{i}")(x)
-        x = nn.LayerNorm(dtype=self.dtype, epsilon=1e-5, name="layer_norm2")(x)
+        x = LayerNorm(dtype=self.dtype, epsilon=1e-5, name="layer_norm2")(x)
         return Dense(self.out, dtype=self.dtype, name="fc2")(x)
 
 

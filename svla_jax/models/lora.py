@@ -84,6 +84,12 @@ class Dense(nn.Module):
     param_dtype: Any = jnp.float32
     kernel_init: Initializer = torch_linear_init
     bias_init: Initializer | None = None
+    # False: the bias is added by the elementwise kernel that consumes y (a GELU, the q/k/v split, the
+    # residual add and the next LayerNorm), not in the GEMM's epilogue. Where the bias is a slice of
+    # deploy.pack_vectors' flat array, cuBLAS's epilogue needs it copied into a buffer of its own first: one
+    # more kernel per layer. The optimization barrier (a no-op at run time) keeps XLA's GEMM rewriter from
+    # moving the add into the GEMM. The same values either way.
+    bias_epilogue: bool = True
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
@@ -97,13 +103,37 @@ class Dense(nn.Module):
         if self.use_bias:
             bias_init = self.bias_init or torch_bias_init(fan_in)
             bias = self.param("bias", bias_init, (self.features,), self.param_dtype)
-            y = y + bias.astype(self.dtype)
+            bias = bias.astype(self.dtype)
+            y = y + bias if self.bias_epilogue else add_bias_after_gemm(y, bias)
         if self.lora.applies_to("/".join(self.scope.path)):
             lora_a = self.param("lora_a", torch_linear_init, (fan_in, self.lora.rank), self.param_dtype)
             lora_b = self.param("lora_b", nn.initializers.zeros, (self.lora.rank, self.features), self.param_dtype)
             update = low_rank_update if self.lora.backward == "explicit" else low_rank_product
             y = y + update(x, lora_a, lora_b, self.lora.scale, jnp.dtype(self.dtype))
         return y
+
+
+@jax.custom_vjp
+def add_bias_after_gemm(y: jax.Array, bias: jax.Array) -> jax.Array:
+    """y [..., n] + bias [n], the add kept out of the GEMM that made y (`Dense.bias_epilogue`). The barrier
+    is in the forward pass only: a barrier on the cotangent too would keep XLA from merging the GEMMs
+    that share it (a LoRA layer's base and adapter input gradients: 152 more cuBLAS calls per full-size
+    train step)."""
+    return jax.lax.optimization_barrier(y) + bias
+
+
+def _add_bias_fwd(y, bias):
+    return add_bias_after_gemm(y, bias), None
+
+
+def _add_bias_bwd(_, cotangent):
+    # lax.reduce with add, summed in the cotangent's dtype: autodiff's transpose of the broadcast, bit for bit
+    # (jnp.sum would accumulate bf16 in float32)
+    zero = jnp.zeros((), cotangent.dtype)
+    return cotangent, jax.lax.reduce(cotangent, zero, jax.lax.add, tuple(range(cotangent.ndim - 1)))
+
+
+add_bias_after_gemm.defvjp(_add_bias_fwd, _add_bias_bwd)
 
 
 def low_rank_product(x: jax.Array, lora_a: jax.Array, lora_b: jax.Array, scale: float, dtype: Any) -> jax.Array:

@@ -12,6 +12,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from svla_jax.models.layer_norm import LayerNorm
 from svla_jax.models.lora import Dense
 from svla_jax.models.vit import TransformerBlock
 
@@ -54,6 +55,6 @@ class SiglipTextTower(nn.Module):
             x = TransformerBlock(c.num_heads, c.mlp_dim, gelu_approximate=True, norm_eps=c.norm_eps,
                                  dtype=self.dtype, attention_impl=self.attention_impl, name=f"layers_{i}")(
                                      x, mask=attn_mask)
-        x = nn.LayerNorm(epsilon=c.norm_eps, dtype=self.dtype, name="final_layer_norm")(x)
+        x = LayerNorm(epsilon=c.norm_eps, dtype=self.dtype, name="final_layer_norm")(x)
         pooled = Dense(c.projection_dim, dtype=self.dtype, name="head")(x[:, -1])
         return x, pooled

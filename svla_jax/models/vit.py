@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from svla_jax.models.attention import dot_product_attention
+from svla_jax.models.layer_norm import LayerNorm
 from svla_jax.models.lora import NO_LORA, Dense, LoRAConfig
 from svla_jax.models.sa_pruner import apply_film
 
@@ -99,9 +100,10 @@ class Mlp(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        x = Dense(self.hidden, lora=self.lora, dtype=self.dtype, name="fc1")(x)
+        # (each bias goes with the GELU / the residual add: lora.Dense's bias_epilogue)
+        x = Dense(self.hidden, lora=self.lora, dtype=self.dtype, bias_epilogue=False, name="fc1")(x)
         x = nn.gelu(x, approximate=self.gelu_approximate)
-        return Dense(self.out, lora=self.lora, dtype=self.dtype, name="fc2")(x)
+        return Dense(self.out, lora=self.lora, dtype=self.dtype, bias_epilogue=False, name="fc2")(x)
 
 
 class Attention(nn.Module):
@@ -116,11 +118,12 @@ class Attention(nn.Module):
     def __call__(self, x: jax.Array, mask: jax.Array | None = None, kv_length: int | None = None) -> jax.Array:
         """x [B, T, D], mask bool [B, 1, T, T] or None -> [B, T, D]; tokens from kv_length on are padding."""
         batch, length, width = x.shape
-        qkv = Dense(3 * width, lora=self.lora, dtype=self.dtype, name="qkv")(x)
+        qkv = Dense(3 * width, lora=self.lora, dtype=self.dtype, bias_epilogue=False, name="qkv")(x)
         qkv = qkv.reshape(batch, length, 3, self.num_heads, width // self.num_heads)
         out = dot_product_attention(qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2], mask, self.attention_impl,
                                     kv_length)
-        return Dense(width, lora=self.lora, dtype=self.dtype, name="proj")(out.reshape(batch, length, width))
+        return Dense(width, lora=self.lora, dtype=self.dtype, bias_epilogue=False, name="proj")(
+            out.reshape(batch, length, width))
 
 
 class TransformerBlock(nn.Module):
@@ -144,7 +147,7 @@ class TransformerBlock(nn.Module):
                  mask: jax.Array | None = None, kv_length: int | None = None) -> jax.Array:
         """x [B, T, D] -> [B, T, D]; tokens from kv_length on are padding (attended by none)."""
         width = x.shape[-1]
-        norm = lambda name: nn.LayerNorm(epsilon=self.norm_eps, dtype=self.dtype, name=name)
+        norm = lambda name: LayerNorm(epsilon=self.norm_eps, dtype=self.dtype, name=name)
         scale = (lambda name: LayerScale(name=name)) if self.layer_scale else (lambda name: (lambda y: y))
         attn = Attention(self.num_heads, self.lora, self.dtype, self.attention_impl, name="attn")
         x = x + scale("ls1")(attn(norm("norm1")(x), mask, kv_length))
@@ -173,7 +176,7 @@ class MAPHead(nn.Module):
         out = dot_product_attention(q.reshape(batch, 1, self.num_heads, head_dim), kv[:, :, 0], kv[:, :, 1])
         out = Dense(width, dtype=self.dtype, name="proj")(out.reshape(batch, 1, width))
         mlp = Mlp(self.mlp_dim, width, self.gelu_approximate, dtype=self.dtype, name="mlp")
-        out = out + mlp(nn.LayerNorm(epsilon=self.norm_eps, dtype=self.dtype, name="norm")(out))
+        out = out + mlp(LayerNorm(epsilon=self.norm_eps, dtype=self.dtype, name="norm")(out))
         return out[:, 0]
 
 
@@ -200,7 +203,7 @@ class VisionTower(nn.Module):
                              self.dtype, self.attention_impl)
             for _ in range(c.depth)
         ]
-        self.norm = nn.LayerNorm(epsilon=c.norm_eps, dtype=self.dtype)
+        self.norm = LayerNorm(epsilon=c.norm_eps, dtype=self.dtype)
         if c.map_head:
             self.attn_pool = MAPHead(c.num_heads, c.mlp_dim, c.gelu_approximate, c.norm_eps, self.dtype)
 

@@ -1,0 +1,201 @@
+"""What XLA's GPU compiler makes of the full-size batch-1 forward, counted on a machine without a GPU.
+
+    # once: the CUDA plugin of this jaxlib, beside the project's environment (~4.4 GB; no GPU needed)
+    pip install --target /tmp/cudasite "jax-cuda13-plugin[with-cuda]==$(python -c 'import jaxlib; print(jaxlib.__version__)')"
+    rm -rf /tmp/cudasite/{jax,jaxlib,numpy,scipy,ml_dtypes,opt_einsum}{,-*,.libs} /tmp/cudasite/bin
+    JAX_PLATFORMS=cpu PYTHONPATH=/tmp/cudasite XLA_FLAGS=--xla_gpu_enable_triton_gemm=false \\
+        python -m bench.gpu_kernels [--configs semanticvla] [--batch 1] [--pack-vectors yes|no|both] --out k.jsonl
+        python -m bench.gpu_kernels --program train-step     # bench.train_step's full-size step instead
+
+JAX compiles for an abstract H100 (`jax.experimental.topologies`, a GPU target description in place
+of a device: deviceless ahead-of-time compilation) the call that bench.latency times in its fastest
+setting: LoRA merged, the LLM's projections fused, the instruction encoded beforehand, the vectors
+packed or not. Without a device XLA does no autotuning, so GEMM algorithms are its defaults, but the
+program's structure is the one a GPU run gets: which ops fuse, which GEMMs go to cuBLAS with which
+epilogue, how many kernels the CUDA graph holds. One JSON line per setting: the launches of the
+optimised HLO's entry computation by kind (`fusion:kLoop`, `fusion:kInput`, `fusion:kCustom` for
+Triton fusions, `cc:<custom-call target>` for cuBLAS and cuDNN) and by source op, and their total.
+
+A thunk is not always one CUDA kernel: a cuBLAS split-K GEMM adds a reduction kernel and each cuDNN
+attention a memset. On the 2026-12-16 H200 profile of the 11.35 ms call (1,423 kernels), this count
+gives 1,309 launches; with those 44 reductions and 83 memsets, 1,436.
+"""
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import os
+import re
+import sys
+import time
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# XLA's GpuTargetConfig of an H100 SXM (what the PJRT plugin reports for one; the cuDNN and CUDA runtime
+# versions only gate which fusions XLA may emit)
+H100_TARGET = """
+gpu_device_info {
+  threads_per_block_limit: 1024 threads_per_warp: 32 shared_memory_per_block: 49152
+  shared_memory_per_core: 233472 threads_per_core_limit: 2048 core_count: 132 fpus_per_core: 128
+  block_dim_limit_x: 2147483647 block_dim_limit_y: 65535 block_dim_limit_z: 65535
+  memory_bandwidth: 3352320000000 l2_cache_size: 52428800 clock_rate_ghz: 1.98
+  device_memory_size: 84929347584 shared_memory_per_block_optin: 232448
+  cuda_compute_capability { major: 9 } registers_per_core_limit: 65536 registers_per_block_limit: 65536
+}
+platform_name: "CUDA"
+dnn_version_info { major: 9 minor: 8 }
+runtime_version { major: 13 minor: 0 patch: 0 }
+device_description_str: "NVIDIA H100 80GB HBM3"
+"""
+
+# entry-computation ops that launch nothing: they name, group or reinterpret buffers
+_NO_LAUNCH = {"parameter", "tuple", "get-tuple-element", "bitcast", "constant", "after-all", "opt-barrier"}
+_INSTRUCTION = re.compile(r"^\s*(?:ROOT )?%(\S+) = .+? ([a-z][\w-]*)\(")
+
+
+def count_launches(hlo_text: str) -> dict:
+    """Optimised HLO text -> {"total", "by_kind": {kind: n}, "by_source": {(kind, source): n}} over the
+    entry computation's instructions (a while loop, which this policy has none of, counts once)."""
+    start = hlo_text.index("\nENTRY ")
+    entry = hlo_text[start:hlo_text.index("\n}\n", start)]
+    by_kind, by_source = collections.Counter(), collections.Counter()
+    for line in entry.splitlines()[1:]:
+        match = _INSTRUCTION.match(line)
+        if not match or match.group(2) in _NO_LAUNCH:
+            continue
+        op = match.group(2)
+        if op == "fusion":
+            kind = "fusion:" + re.search(r"kind=(\w+)", line).group(1)
+        elif op == "custom-call":
+            kind = "cc:" + re.search(r'custom_call_target="([^"]*)"', line).group(1)
+        else:
+            kind = op
+        source = re.search(r'op_name="([^"]*)"', line)
+        # the op's last two name-stack parts, layer numbers folded: "mlp/mul", "attn/slice"
+        parts = re.sub(r"_\d+\b", "_N", source.group(1)).split("/")[-2:] if source else ["?"]
+        by_kind[kind] += 1
+        by_source[(kind, "/".join(parts))] += 1
+    return {"total": sum(by_kind.values()), "by_kind": dict(by_kind.most_common()),
+            "by_source": {f"{kind} {source}": n for (kind, source), n in by_source.most_common()}}
+
+
+def abstract_h100():
+    """A NamedSharding on one abstract H100: arguments placed on it make jit compile for that GPU."""
+    import jax
+    from jax.experimental import topologies
+
+    try:
+        topology = topologies.get_topology_desc(platform="cuda", target_config=H100_TARGET, topology="1x1x1")
+    except (NotImplementedError, RuntimeError) as error:
+        raise SystemExit(f"bench.gpu_kernels: no CUDA compiler in this environment ({error}). Install jaxlib's "
+                         f"CUDA plugin beside it and run with JAX_PLATFORMS=cpu (see this module's docstring).")
+    mesh = topologies.make_mesh(topology, (1,), ("gpu",))
+    return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+
+
+def forward_launches(name: str, batch_size: int, packed: bool, prompt_len: int = 24) -> dict:
+    """Compile the policy's per-step call (bench.latency's fastest setting) for an abstract H100, count."""
+    import jax
+    import jax.numpy as jnp
+
+    sys.path.insert(0, ROOT)
+    from svla_jax.config_loader import load_config
+    from svla_jax.models import SemanticVLA, SemanticVLAConfig, example_batch, init_params
+    from svla_jax.models.deploy import inference_config, inference_layout, pack_vectors
+
+    config = load_config(os.path.join(ROOT, "configs", f"{name}.py"),
+                         ["model.dtype=bfloat16", f"prompt_len={prompt_len}", "model.attention_impl=cudnn"])
+    model_config = SemanticVLAConfig.from_dict(config.model)
+    batch = example_batch(model_config, batch_size, prompt_len, config.text_len)
+    trained = jax.eval_shape(lambda: init_params(SemanticVLA(model_config), jax.random.PRNGKey(0), batch))
+    trained = jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, jnp.bfloat16), trained)
+    params = jax.eval_shape(lambda p: inference_layout(model_config, p)[1], trained)
+    model = SemanticVLA(inference_config(model_config))
+    unpack = lambda p: p
+    if packed:  # (pack_vectors' unpack is static: its slot table comes out of the shape-only trace)
+        slot_table = {}
+
+        def pack(p):
+            packed_params, slot_table["unpack"] = pack_vectors(p)
+            return packed_params
+
+        params = jax.eval_shape(pack, params)
+        unpack = slot_table["unpack"]
+    batch["instruction"] = jax.eval_shape(
+        lambda p, b: model.apply({"params": unpack(p)}, b, method=SemanticVLA.encode_instruction), params, batch)
+    gpu = abstract_h100()
+    on_gpu = lambda tree: jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=gpu), tree)
+    forward = jax.jit(lambda p, b: model.apply({"params": unpack(p)}, b, instruction=b["instruction"]))
+    start = time.time()
+    compiled = forward.lower(on_gpu(params), on_gpu(batch)).compile()
+    compile_seconds = time.time() - start
+    return dict(bench="gpu_kernels", config=name, batch=batch_size, vectors_packed=packed,
+                weight_arrays=len(jax.tree.leaves(params)), projections="fused", instruction_cached=True,
+                lora="merged", target="NVIDIA H100 80GB HBM3 (abstract, no autotuning)",
+                compile_s=round(compile_seconds, 1), xla_flags=os.environ.get("XLA_FLAGS", ""),
+                jax=jax.__version__, **count_launches(compiled.as_text()))
+
+
+def train_step_launches(batch_size: int = 16) -> dict:
+    """The same count for bench.train_step's full-size JAX step (jax_cudnn: LoRA r=64, cuDNN attention, one
+    device), compiled for the abstract H100."""
+    import jax
+    import jax.numpy as jnp
+
+    sys.path.insert(0, ROOT)
+    from bench import train_step as bench_train
+    from svla_jax import optim, sharding
+    from svla_jax.models.policy import SemanticVLA, example_batch, init_params
+    from svla_jax.trainable import trainable_mask
+    from train.state import create_state
+    from train.step import batch_sharding, jit_train_step, make_train_step
+
+    gpu = abstract_h100()
+    cfg = bench_train.model_config(False, False, "cudnn", None, "explicit")
+    opt = optim.make_optimizer(bench_train.train_config())
+    schedule = optim.learning_rate_schedule(bench_train.train_config())
+    mesh = sharding.make_mesh({"data": 1, "fsdp": 1}, list(gpu.mesh.devices.flat))
+    model = SemanticVLA(cfg)
+    params = jax.eval_shape(lambda key: init_params(model, key), jax.random.PRNGKey(0))
+    mask = trainable_mask(params, cfg)
+    state = jax.eval_shape(lambda p: create_state(p, mask, opt, frozen_dtype=jnp.bfloat16), params)
+    step = jit_train_step(make_train_step(model, opt, schedule), mesh, sharding.tree_shardings(state, mesh))
+    placed = lambda s, where: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=where)
+    batch = jax.eval_shape(lambda: example_batch(cfg, batch_size, bench_train.PROMPT_LEN, bench_train.TEXT_LEN))
+    batch = jax.tree.map(lambda s: placed(s, batch_sharding(mesh)), batch)
+    key = placed(jax.ShapeDtypeStruct((2,), jnp.uint32), jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
+    start = time.time()
+    compiled = step.lower(state, batch, key).compile()
+    return dict(bench="gpu_kernels", program="train_step jax_cudnn", batch=batch_size, lora_rank=cfg.lora.rank,
+                target="NVIDIA H100 80GB HBM3 (abstract, no autotuning)", compile_s=round(time.time() - start, 1),
+                xla_flags=os.environ.get("XLA_FLAGS", ""), jax=jax.__version__, **count_launches(compiled.as_text()))
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--program", default="forward", choices=["forward", "train-step"],
+                        help="forward: the policy's per-step call (--configs, --batch, --pack-vectors); train-step: "
+                        "bench.train_step's full-size JAX step at batch 16 (~4 min to compile on 2 cores)")
+    parser.add_argument("--configs", default="semanticvla")
+    parser.add_argument("--batch", type=int, default=1)
+    parser.add_argument("--pack-vectors", default="yes", choices=["no", "yes", "both"])
+    parser.add_argument("--top", type=int, default=40, help="how many by-source rows each JSON line keeps")
+    parser.add_argument("--out", default=None, help="append the JSON lines here too")
+    args = parser.parse_args(argv)
+    packings = {"no": (False,), "yes": (True,), "both": (False, True)}[args.pack_vectors]
+    if args.program == "train-step":
+        records = [train_step_launches()]
+    else:
+        records = (forward_launches(name, args.batch, packed) for name in args.configs.split(",") for packed in packings)
+    for record in records:
+        record["by_source"] = dict(list(record["by_source"].items())[:args.top])
+        line = json.dumps(record)
+        print(line, flush=True)
+        if args.out:
+            with open(args.out, "a") as out:
+                out.write(line + "\n")
+
+
+if __name__ == "__main__":
+    main()
