@@ -12,13 +12,13 @@ Needs a GPU (cuDNN); on a CPU it says so and exits with status 2.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
+from bench.json_lines import emit
 from bench.latency import _median_seconds
 from svla_jax.models.attention import dot_product_attention
 
@@ -77,10 +77,7 @@ def main(argv=None) -> int:
         except Exception as error:  # a case cuDNN rejects is the finding; the others still run
             line = dict(case=case[0], error=f"{type(error).__name__}: {str(error)[-400:]}")
             failed = True
-        print(json.dumps(line), flush=True)
-        if args.out:
-            with open(args.out, "a") as f:
-                f.write(json.dumps(line) + "\n")
+        emit(line, args.out)
     return 1 if failed else 0
 
 

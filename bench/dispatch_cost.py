@@ -13,8 +13,9 @@ same XLA_FLAGS as the latency probe to compare command-buffer modes.
 from __future__ import annotations
 
 import argparse
-import json
 import time
+
+from bench.json_lines import emit
 
 
 def measure(count: int, runs: int) -> dict:
@@ -56,11 +57,7 @@ def main(argv=None) -> None:
     if any(c < 1 for c in counts) or args.runs < 1:
         raise SystemExit(f"--counts and --runs must be positive, got {args.counts!r} and {args.runs}")
     for count in counts:
-        line = json.dumps(measure(count, args.runs))
-        print(line, flush=True)
-        if args.out:
-            with open(args.out, "a") as f:
-                f.write(line + "\n")
+        emit(measure(count, args.runs), args.out)
 
 
 if __name__ == "__main__":

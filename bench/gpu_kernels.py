@@ -24,11 +24,12 @@ from __future__ import annotations
 
 import argparse
 import collections
-import json
 import os
 import re
 import sys
 import time
+
+from bench.json_lines import emit
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -190,11 +191,7 @@ def main(argv=None):
         records = (forward_launches(name, args.batch, packed) for name in args.configs.split(",") for packed in packings)
     for record in records:
         record["by_source"] = dict(list(record["by_source"].items())[:args.top])
-        line = json.dumps(record)
-        print(line, flush=True)
-        if args.out:
-            with open(args.out, "a") as out:
-                out.write(line + "\n")
+        emit(record, args.out)
 
 
 if __name__ == "__main__":

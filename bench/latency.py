@@ -15,13 +15,14 @@ Each result is printed as one JSON line as soon as it is measured (and appended 
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import subprocess
 import sys
 import time
 from collections.abc import Mapping
+
+from bench.json_lines import emit
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -41,14 +42,6 @@ def _config_path(name: str) -> str:
     """'semanticvla' or 'semanticvla:tiny' -> the config spec."""
     file, sep, variant = name.partition(":")
     return os.path.join(ROOT, "configs", f"{file}.py") + sep + variant
-
-
-def _emit(result: dict, out: str | None):
-    line = json.dumps(result)
-    print(line, flush=True)
-    if out:
-        with open(out, "a") as f:
-            f.write(line + "\n")
 
 
 def _fresh_inputs_check(compiled, params, batch, model_config, batch_size: int, prompt_len: int, text_len: int):
@@ -159,7 +152,7 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
                     with jax.profiler.trace(os.path.join(profile, f"{name.replace(':', '_')}_b{batch_size}{suffix}")):
                         for _ in range(5):
                             jax.block_until_ready(compiled(call_params, batch))
-                _emit(dict(framework="jax", config=name, batch=batch_size, latency_ms=round(seconds * 1e3, 3),
+                emit(dict(framework="jax", config=name, batch=batch_size, latency_ms=round(seconds * 1e3, 3),
                            actions_per_s=round(batch_size * model_config.action_chunk / seconds, 1),
                            llm_seq_len=model_config.seq_len(prompt_len), compile_s=round(compile_seconds, 1),
                            init_s=round(init_seconds, 1), attention_impl=model_config.attention_impl or "default",
@@ -204,7 +197,7 @@ def bench_torch(name: str, batches: list[int], runs: int, prompt_len: int, out, 
             sync()
 
         seconds = _median_seconds(step, runs)
-        _emit(dict(framework="torch-eager", config=name, batch=batch_size, latency_ms=round(seconds * 1e3, 3),
+        emit(dict(framework="torch-eager", config=name, batch=batch_size, latency_ms=round(seconds * 1e3, 3),
                    actions_per_s=round(batch_size * c.action_chunk / seconds, 1), llm_seq_len=c.seq_len(prompt_len),
                    device=torch.cuda.get_device_name() if device.type == "cuda" else "cpu", torch=torch.__version__,
                    timm=timm.__version__, transformers=transformers.__version__), out)
