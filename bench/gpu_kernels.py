@@ -95,22 +95,33 @@ def abstract_h100():
     return jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
 
 
+def _compiled_record(lowered, **fields) -> dict:
+    """Compile a program lowered for the abstract H100; its JSON record: `fields`, the compile time, the
+    flags and jax version it was compiled under, and count_launches' counts."""
+    import jax
+
+    start = time.time()
+    compiled = lowered.compile()
+    return dict(bench="gpu_kernels", **fields, target="NVIDIA H100 80GB HBM3 (abstract, no autotuning)",
+                compile_s=round(time.time() - start, 1), xla_flags=os.environ.get("XLA_FLAGS", ""),
+                jax=jax.__version__, **count_launches(compiled.as_text()))
+
+
 def forward_launches(name: str, batch_size: int, packed: bool, prompt_len: int = 24) -> dict:
     """Compile the policy's per-step call (bench.latency's fastest setting) for an abstract H100, count."""
     import jax
-    import jax.numpy as jnp
 
     sys.path.insert(0, ROOT)
+    from bench.latency import _config_path, bf16_param_shapes
     from svla_jax.config_loader import load_config
-    from svla_jax.models import SemanticVLA, SemanticVLAConfig, example_batch, init_params
+    from svla_jax.models import SemanticVLA, SemanticVLAConfig, example_batch
     from svla_jax.models.deploy import inference_config, inference_layout, pack_vectors
 
-    config = load_config(os.path.join(ROOT, "configs", f"{name}.py"),
+    config = load_config(_config_path(name),
                          ["model.dtype=bfloat16", f"prompt_len={prompt_len}", "model.attention_impl=cudnn"])
     model_config = SemanticVLAConfig.from_dict(config.model)
     batch = example_batch(model_config, batch_size, prompt_len, config.text_len)
-    trained = jax.eval_shape(lambda: init_params(SemanticVLA(model_config), jax.random.PRNGKey(0), batch))
-    trained = jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, jnp.bfloat16), trained)
+    trained = bf16_param_shapes(SemanticVLA(model_config), model_config, prompt_len, config.text_len)
     params = jax.eval_shape(lambda p: inference_layout(model_config, p)[1], trained)
     model = SemanticVLA(inference_config(model_config))
     unpack = lambda p: p
@@ -128,14 +139,9 @@ def forward_launches(name: str, batch_size: int, packed: bool, prompt_len: int =
     gpu = abstract_h100()
     on_gpu = lambda tree: jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=gpu), tree)
     forward = jax.jit(lambda p, b: model.apply({"params": unpack(p)}, b, instruction=b["instruction"]))
-    start = time.time()
-    compiled = forward.lower(on_gpu(params), on_gpu(batch)).compile()
-    compile_seconds = time.time() - start
-    return dict(bench="gpu_kernels", config=name, batch=batch_size, vectors_packed=packed,
-                weight_arrays=len(jax.tree.leaves(params)), projections="fused", instruction_cached=True,
-                lora="merged", target="NVIDIA H100 80GB HBM3 (abstract, no autotuning)",
-                compile_s=round(compile_seconds, 1), xla_flags=os.environ.get("XLA_FLAGS", ""),
-                jax=jax.__version__, **count_launches(compiled.as_text()))
+    return _compiled_record(forward.lower(on_gpu(params), on_gpu(batch)), config=name, batch=batch_size,
+                            vectors_packed=packed, weight_arrays=len(jax.tree.leaves(params)),
+                            projections="fused", instruction_cached=True, lora="merged")
 
 
 def train_step_launches(batch_size: int = 16) -> dict:
@@ -166,11 +172,8 @@ def train_step_launches(batch_size: int = 16) -> dict:
     batch = jax.eval_shape(lambda: example_batch(cfg, batch_size, bench_train.PROMPT_LEN, bench_train.TEXT_LEN))
     batch = jax.tree.map(lambda s: placed(s, batch_sharding(mesh)), batch)
     key = placed(jax.ShapeDtypeStruct((2,), jnp.uint32), jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
-    start = time.time()
-    compiled = step.lower(state, batch, key).compile()
-    return dict(bench="gpu_kernels", program="train_step jax_cudnn", batch=batch_size, lora_rank=cfg.lora.rank,
-                target="NVIDIA H100 80GB HBM3 (abstract, no autotuning)", compile_s=round(time.time() - start, 1),
-                xla_flags=os.environ.get("XLA_FLAGS", ""), jax=jax.__version__, **count_launches(compiled.as_text()))
+    return _compiled_record(step.lower(state, batch, key), program="train_step jax_cudnn", batch=batch_size,
+                            lora_rank=cfg.lora.rank)
 
 
 def main(argv=None):

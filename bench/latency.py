@@ -64,17 +64,23 @@ def _fresh_inputs_check(compiled, params, batch, model_config, batch_size: int, 
                 actions_abs_mean=float(jnp.abs(reference).mean()))
 
 
-def random_bf16_params(model, model_config, prompt_len: int, text_len: int):
-    """N(0, 0.02) bf16 weights of the model's shapes (bench/random_weights.py: without compiling the
-    model's own initialiser)."""
+def bf16_param_shapes(model, model_config, prompt_len: int, text_len: int):
+    """The model's parameters as bf16 ShapeDtypeStructs (its initialiser traced, nothing computed)."""
     import jax
     import jax.numpy as jnp
-    from bench.random_weights import random_params
     from svla_jax.models import example_batch, init_params
 
     batch = example_batch(model_config, 1, prompt_len, text_len)
     shapes = jax.eval_shape(lambda: init_params(model, jax.random.PRNGKey(0), batch))
-    return random_params(jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, jnp.bfloat16), shapes))
+    return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, jnp.bfloat16), shapes)
+
+
+def random_bf16_params(model, model_config, prompt_len: int, text_len: int):
+    """N(0, 0.02) bf16 weights of the model's shapes (bench/random_weights.py: without compiling the
+    model's own initialiser)."""
+    from bench.random_weights import random_params
+
+    return random_params(bf16_param_shapes(model, model_config, prompt_len, text_len))
 
 
 def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attention_impl: str | None, out,

@@ -17,7 +17,7 @@ the 0-/1-D ones (biases, norm scales, layer scales: 856 of them, 1.8 M values) i
 dtype; `unpack` slices them back inside the jitted function, where XLA fuses each slice into its
 consumer. The matrices stay separate arrays, so no GEMM reads a slice. A bias that XLA moves into a
 cuBLAS GEMM's epilogue is the exception: the GEMM needs it in a buffer of its own, a copy kernel per
-layer (226 of them in the full-size forward), so the towers' linear layers add their biases in the
+layer (231 of them in the full-size forward), so the towers' linear layers add their biases in the
 elementwise kernel after the GEMM (`lora.Dense(bias_epilogue=False)`; `python -m bench.gpu_kernels`
 counts the kernels). Each vector starts on a 128-byte boundary, as cuBLASLt requires of a GEMM's bias
 epilogue.
