@@ -5,7 +5,7 @@
     rm -rf /tmp/cudasite/{jax,jaxlib,numpy,scipy,ml_dtypes,opt_einsum}{,-*,.libs} /tmp/cudasite/bin
     JAX_PLATFORMS=cpu PYTHONPATH=/tmp/cudasite XLA_FLAGS=--xla_gpu_enable_triton_gemm=false \\
         python -m bench.gpu_kernels [--configs semanticvla] [--batch 1] [--pack-vectors yes|no|both] --out k.jsonl
-        python -m bench.gpu_kernels --program train-step     # bench.train_step's full-size step instead
+        python -m bench.gpu_kernels --program train-step [--lora-backward autodiff]   # bench.train_step's step
 
 JAX compiles for an abstract H100 (`jax.experimental.topologies`, a GPU target description in place
 of a device: deviceless ahead-of-time compilation) the call that bench.latency times in its fastest
@@ -14,7 +14,9 @@ packed or not. Without a device XLA does no autotuning, so GEMM algorithms are i
 program's structure is the one a GPU run gets: which ops fuse, which GEMMs go to cuBLAS with which
 epilogue, how many kernels the CUDA graph holds. One JSON line per setting: the launches of the
 optimised HLO's entry computation by kind (`fusion:kLoop`, `fusion:kInput`, `fusion:kCustom` for
-Triton fusions, `cc:<custom-call target>` for cuBLAS and cuDNN) and by source op, and their total.
+Triton fusions, `cc:<custom-call target>` for cuBLAS and cuDNN) and by source op, and their total;
+and the bytes the launches read and write (`launch_bytes`): `fusion_gb` for XLA's own kernels, which
+memory bandwidth bounds, by source, and `library_gb` for the cuBLAS and cuDNN calls.
 
 A thunk is not always one CUDA kernel: a cuBLAS split-K GEMM adds a reduction kernel and each cuDNN
 attention a memset. On the 2026-12-16 H200 profile of the 11.35 ms call (1,423 kernels), this count
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import math
 import os
 import re
 import sys
@@ -81,6 +84,101 @@ def count_launches(hlo_text: str) -> dict:
             "by_source": {f"{kind} {source}": n for (kind, source), n in by_source.most_common()}}
 
 
+_DTYPE_BYTES = {"pred": 1, "s8": 1, "u8": 1, "s16": 2, "u16": 2, "f16": 2, "bf16": 2, "s32": 4, "u32": 4, "f32": 4,
+                "s64": 8, "u64": 8, "f64": 8}
+_ARRAY = re.compile(r"\b(" + "|".join(_DTYPE_BYTES) + r")\[([\d,]*)\]")
+_WORKSPACE = re.compile(r", s8\[\d+\]\{0\}")  # a cuBLAS / cuDNN call's scratch buffer in its result tuple
+
+
+def _array_bytes(type_text: str) -> int:
+    """Bytes of every array in an HLO type ("bf16[8,32]{1,0}", or a tuple of them)."""
+    total = 0
+    for dtype, dims in _ARRAY.findall(type_text):
+        total += _DTYPE_BYTES[dtype] * math.prod(int(d) for d in dims.split(",") if d)
+    return total
+
+
+def _computations(hlo_text: str) -> dict[str, list[str]]:
+    """{computation name: its instruction lines} of an HLO module's text."""
+    bodies, name = {}, None
+    for line in hlo_text.splitlines():
+        header = re.match(r"^(?:ENTRY )?%(\S+) \(", line)
+        if header and line.rstrip().endswith("{"):
+            name, bodies[header.group(1)] = header.group(1), []
+        elif line.startswith("}"):
+            name = None
+        elif name:
+            bodies[name].append(line)
+    return bodies
+
+
+def _parameter_reads(body: list[str]) -> dict[int, int]:
+    """{parameter number: bytes read} of a fused computation's parameters that it uses only through slices:
+    what the slices take, not the whole array (pack_vectors' flat arrays, a merged GEMM's output)."""
+    types, parameters, users = {}, {}, collections.defaultdict(list)
+    for line in body:
+        match = _INSTRUCTION.match(line)
+        if not match:
+            continue
+        name, op = match.groups()
+        types[name] = line.split(" = ", 1)[1].split(f" {op}(", 1)[0]
+        operands = line.split(f" {op}(", 1)[1].split(")", 1)[0]
+        if op == "parameter":
+            parameters[name] = int(operands)
+        for operand in re.findall(r"%([\w.\-]+)", operands):
+            users[operand].append((op, name))
+    reads = {}
+    for name, number in parameters.items():
+        uses = users.get(name, [])
+        if uses and all(op in ("slice", "dynamic-slice") for op, _ in uses):
+            reads[number] = min(_array_bytes(types[name]), sum(_array_bytes(types[user]) for _, user in uses))
+    return reads
+
+
+def launch_bytes(hlo_text: str) -> dict:
+    """Optimised HLO text -> the bytes each launch of the entry computation reads and writes (operands plus
+    results; a fusion operand used only through slices counts the slices): {"fusion": XLA's own kernels,
+    the memory-bound part; "library": cuBLAS and cuDNN calls; "fusion_by_source": {source: bytes}}, by
+    count_launches' source names. An upper bound for a fusion that reads an operand only in part otherwise
+    (a broadcast's source, a gather)."""
+    bodies = _computations(hlo_text)
+    entry = re.search(r"^ENTRY %(\S+) ", hlo_text, re.M).group(1)
+    types, reads_of = {}, {}
+    fusion, library, by_source = 0, 0, collections.Counter()
+    for line in bodies[entry]:
+        match = _INSTRUCTION.match(line)
+        if not match:
+            continue
+        name, op = match.groups()
+        result_type = line.split(" = ", 1)[1].split(f" {op}(", 1)[0]
+        types[name] = result_type
+        if op in _NO_LAUNCH:
+            continue
+        operands = re.findall(r"%([\w.\-]+)", line.split(f" {op}(", 1)[1].split(")", 1)[0])
+        sizes = [_array_bytes(types.get(operand, "")) for operand in operands]
+        called = re.search(r"calls=%([\w.\-]+)", line)
+        if op == "fusion" and called and called.group(1) in bodies:
+            if called.group(1) not in reads_of:
+                reads_of[called.group(1)] = _parameter_reads(bodies[called.group(1)])
+            sizes = [min(size, reads_of[called.group(1)].get(i, size)) for i, size in enumerate(sizes)]
+        moved = sum(sizes) + _array_bytes(_WORKSPACE.sub("", result_type))
+        if op == "custom-call":
+            library += moved
+        else:
+            fusion += moved
+            source = re.search(r'op_name="([^"]*)"', line)
+            parts = re.sub(r"_\d+\b", "_N", source.group(1)).split("/")[-2:] if source else ["?"]
+            by_source["/".join(parts)] += moved
+    return {"fusion": fusion, "library": library, "fusion_by_source": dict(by_source.most_common())}
+
+
+def _in_gb(moved: dict) -> dict:
+    """launch_bytes' counts as the JSON record's GB fields."""
+    gb = lambda n: round(n / 1e9, 3)
+    return {"fusion_gb": gb(moved["fusion"]), "library_gb": gb(moved["library"]),
+            "fusion_by_source_gb": {k: gb(v) for k, v in moved["fusion_by_source"].items()}}
+
+
 def abstract_h100():
     """A NamedSharding on one abstract H100: arguments placed on it make jit compile for that GPU."""
     import jax
@@ -104,7 +202,7 @@ def _compiled_record(lowered, **fields) -> dict:
     compiled = lowered.compile()
     return dict(bench="gpu_kernels", **fields, target="NVIDIA H100 80GB HBM3 (abstract, no autotuning)",
                 compile_s=round(time.time() - start, 1), xla_flags=os.environ.get("XLA_FLAGS", ""),
-                jax=jax.__version__, **count_launches(compiled.as_text()))
+                jax=jax.__version__, **count_launches(compiled.as_text()), **_in_gb(launch_bytes(compiled.as_text())))
 
 
 def forward_launches(name: str, batch_size: int, packed: bool, prompt_len: int = 24) -> dict:
@@ -144,7 +242,7 @@ def forward_launches(name: str, batch_size: int, packed: bool, prompt_len: int =
                             projections="fused", instruction_cached=True, lora="merged")
 
 
-def train_step_launches(batch_size: int = 16) -> dict:
+def train_step_launches(batch_size: int = 16, lora_backward: str = "explicit") -> dict:
     """The same count for bench.train_step's full-size JAX step (jax_cudnn: LoRA r=64, cuDNN attention, one
     device), compiled for the abstract H100."""
     import jax
@@ -159,7 +257,7 @@ def train_step_launches(batch_size: int = 16) -> dict:
     from train.step import batch_sharding, jit_train_step, make_train_step
 
     gpu = abstract_h100()
-    cfg = bench_train.model_config(False, False, "cudnn", None, "explicit")
+    cfg = bench_train.model_config(False, False, "cudnn", None, lora_backward)
     opt = optim.make_optimizer(bench_train.train_config())
     schedule = optim.learning_rate_schedule(bench_train.train_config())
     mesh = sharding.make_mesh({"data": 1, "fsdp": 1}, list(gpu.mesh.devices.flat))
@@ -173,7 +271,7 @@ def train_step_launches(batch_size: int = 16) -> dict:
     batch = jax.tree.map(lambda s: placed(s, batch_sharding(mesh)), batch)
     key = placed(jax.ShapeDtypeStruct((2,), jnp.uint32), jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
     return _compiled_record(step.lower(state, batch, key), program="train_step jax_cudnn", batch=batch_size,
-                            lora_rank=cfg.lora.rank)
+                            lora_rank=cfg.lora.rank, lora_backward=lora_backward)
 
 
 def main(argv=None):
@@ -184,16 +282,19 @@ def main(argv=None):
     parser.add_argument("--configs", default="semanticvla")
     parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--pack-vectors", default="yes", choices=["no", "yes", "both"])
+    parser.add_argument("--lora-backward", default="explicit", choices=["explicit", "autodiff"],
+                        help="train-step: model.lora.backward (bench.train_step's flag of that name)")
     parser.add_argument("--top", type=int, default=40, help="how many by-source rows each JSON line keeps")
     parser.add_argument("--out", default=None, help="append the JSON lines here too")
     args = parser.parse_args(argv)
     packings = {"no": (False,), "yes": (True,), "both": (False, True)}[args.pack_vectors]
     if args.program == "train-step":
-        records = [train_step_launches()]
+        records = [train_step_launches(lora_backward=args.lora_backward)]
     else:
         records = (forward_launches(name, args.batch, packed) for name in args.configs.split(",") for packed in packings)
     for record in records:
-        record["by_source"] = dict(list(record["by_source"].items())[:args.top])
+        for key in ("by_source", "fusion_by_source_gb"):
+            record[key] = dict(list(record[key].items())[:args.top])
         emit(record, args.out)
 
 

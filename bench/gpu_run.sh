@@ -176,6 +176,11 @@ case "$part" in
     # LORA_BASELINE=1: LoRA's backward left to autodiff (model.lora.backward=autodiff: the transpose + convert
     # per adapter gradient that lora.low_rank_update removes)
     [ -n "${LORA_BASELINE:-}" ] && train_baseline lora_autodiff --lora-backward autodiff
+    # BASELINE_TREE=DIR: the same step from an earlier commit's code, on the same machine: DIR is a git worktree
+    # of it, carried with the call (git worktree add .baseline_tree REV; echo .baseline_tree >> .git/info/exclude;
+    # git -C .baseline_tree rev-parse --short HEAD > .baseline_tree/REV; carry [".baseline_tree", ".gpu_site"]);
+    # `python -m` puts DIR first on the path, before this checkout
+    [ -n "${BASELINE_TREE:-}" ] && (cd "$BASELINE_TREE" && train_baseline "tree_$(cat REV 2>/dev/null || git rev-parse --short HEAD 2>/dev/null || echo unknown)")
     for which in jax_cudnn jax jax_llm; do flat_trace "/root/prof_train/$which" "$OUT/train_$which.xplane.pb"; done
     ;;
   sim-warm)  # compile MJX-warp's kernels (~250 s on a fresh machine, CPU-bound) into ~/.cache/warp in the

@@ -57,8 +57,9 @@ def semanticvla() -> ml_collections.ConfigDict:
         sequence_multiple=None,  # token sequences padded once to a multiple of this; None: 8 with cuDNN, else 1
         remat=False,
         remat_policy="nothing_saveable",  # jax.checkpoint_policies name, used when remat=True
-        # backward: "explicit" (svla_jax/models/lora.py low_rank_update) or "autodiff" (same gradients)
-        lora=dict(rank=64, alpha=128.0, targets=LORA_TARGETS, backward="explicit"),
+        # backward: "explicit" (svla_jax/models/lora.py low_rank_update) or "autodiff" (same gradients);
+        # separate_gemms: the adapters' GEMMs kept apart from the base layers' (explicit only; same values)
+        lora=dict(rank=64, alpha=128.0, targets=LORA_TARGETS, backward="explicit", separate_gemms=True),
     ))
     # Sequence lengths of the text inputs (prompt for the LLM, instruction for the SigLIP text tower).
     config.prompt_len = 48

@@ -42,7 +42,7 @@ def test_paper_token_budgets():
 
 
 def test_unknown_override_key_lists_valid_keys():
-    with pytest.raises(ConfigError, match=r"unknown config key 'model\.lora\.rnak'.*'alpha', 'backward', 'rank', 'targets'"):
+    with pytest.raises(ConfigError, match=r"unknown config key 'model\.lora\.rnak'.*'alpha', 'backward', 'rank', 'separate_gemms', 'targets'"):
         load_config(config_path("semanticvla"), ["model.lora.rnak=3"])
     with pytest.raises(ConfigError, match=r"unknown config key 'modle'.*'model'"):
         load_config(config_path("semanticvla"), ["modle.dtype=float32"])

@@ -1,7 +1,10 @@
 """svla_jax/models/deploy.py: the inference layout's packed vectors (fewer arrays per call), and the
 latency benchmark's JAX part on a tiny config with both packings."""
+import dataclasses
 import json
+import re
 
+import flax.traverse_util as traverse_util
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -38,6 +41,26 @@ def test_packed_policy_acts_like_the_unpacked_one():
     reference = jax.jit(lambda p, b: model.apply({"params": p}, b))(inference_params, batch)
     ours = jax.jit(lambda p, b: model.apply({"params": unpack(p)}, b))(packed, batch)
     np.testing.assert_allclose(np.asarray(ours), np.asarray(reference), rtol=1e-6, atol=1e-6)
+
+
+def test_bias_after_gemm_is_the_inference_layout_setting_and_keeps_the_actions():
+    # training keeps the biases in cuBLAS's epilogues (fewer bytes per train step); the inference layout adds
+    # them after an optimization barrier in every tower linear layer (no bias copies out of pack_vectors)
+    _, model_config, _, params, batch = tiny("semanticvla")
+    config, inference_params = inference_layout(model_config, params)
+    assert config.bias_after_gemm and not model_config.bias_after_gemm
+    barriers = lambda cfg: str(jax.make_jaxpr(lambda p, b: SemanticVLA(cfg).apply({"params": p}, b))(
+        inference_params, batch)).count("optimization_barrier")
+    # one per linear layer of the towers' blocks (qkv, proj, fc1, fc2), the Dense-Fusers and the ID-Pruner's
+    # text projection: their biases in the parameter tree
+    flat = traverse_util.flatten_dict(inference_params, sep="/")
+    layer = re.compile(r"^((dino|siglip)/blocks_\d+|siglip_text/layers_\d+|dense_fuser_\d+/\w+|\w+_pruner/text_proj)/"
+                       r"(attn/qkv|attn/proj|mlp/fc1|mlp/fc2|fc1|fc2)/bias$")
+    assert barriers(config) == sum(1 for path in flat if layer.match(path)) > 0
+    assert barriers(dataclasses.replace(config, bias_after_gemm=False)) == 0
+    apply = lambda cfg: jax.jit(lambda p, b: SemanticVLA(cfg).apply({"params": p}, b))(inference_params, batch)
+    np.testing.assert_array_equal(np.asarray(apply(config)),
+                                  np.asarray(apply(dataclasses.replace(config, bias_after_gemm=False))))
 
 
 def test_latency_bench_measures_both_packings(tmp_path):

@@ -124,3 +124,21 @@ def test_low_rank_update_backward_writes_adapter_gradients_without_transposes():
     assert "transpose" not in names, names
     f32_dots = [eqn for eqn in ours if eqn.primitive.name == "dot_general" and eqn.outvars[0].aval.dtype == jnp.float32]
     assert sorted(eqn.outvars[0].aval.shape for eqn in f32_dots) == [(4, 7), (12, 4)]
+
+
+def test_low_rank_update_separate_gemms_barriers():
+    # separate_gemms keeps XLA from merging the adapter's GEMMs into the base layer's (x @ lora_a with
+    # x @ kernel, d_y @ lora_b^T with d_y @ kernel^T): one barrier in each pass, the same values and gradients
+    x, lora_a, lora_b, cotangent = _low_rank_inputs(jnp.float32)
+    dtype = jnp.dtype(jnp.float32)
+    kernel = jax.random.normal(jax.random.PRNGKey(9), (12, 7))
+    layer = lambda separate: lambda x, a, b: x @ kernel + low_rank_update(x, a, b, 2.0, dtype, separate)
+    outputs = {separate: jax.vjp(layer(separate), x, lora_a, lora_b) for separate in (True, False)}
+    np.testing.assert_array_equal(np.asarray(outputs[True][0]), np.asarray(outputs[False][0]))
+    for got, want in zip(outputs[True][1](cotangent), outputs[False][1](cotangent)):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    barriers = lambda separate, backward: str(jax.make_jaxpr(
+        lambda *a: (lambda out, vjp: vjp(cotangent) if backward else out)(*jax.vjp(layer(separate), *a)))(
+            x, lora_a, lora_b)).count("optimization_barrier")
+    assert (barriers(True, False), barriers(False, False)) == (1, 0)  # the forward pass's, on x
+    assert (barriers(True, True), barriers(False, True)) == (2, 0)  # and the backward's, on d_y

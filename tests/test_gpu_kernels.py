@@ -81,3 +81,46 @@ def test_count_launches_of_a_known_entry_computation():
     assert counts["by_source"] == {"fusion:kLoop mlp/mul": 2,  # layers 12 and 4 folded into one row
                                    "cc:__cublas$lt$matmul ...i,io->...o/dot_general": 1,
                                    "fusion:kCustom norm2/convert_element_type": 1}
+
+
+# a fusion that reads its first operand only through a slice (a bias out of a packed flat array), and one
+# that reads all of it
+_SLICED = """
+HloModule jit_g
+
+%fused_slice (p0: f32[1024], p1: f32[8,16]) -> f32[8,16] {
+  %p0 = f32[1024]{0} parameter(0)
+  %slice.1 = f32[16]{0} slice(%p0), slice={[32:48]}
+  %broadcast.1 = f32[8,16]{1,0} broadcast(%slice.1), dimensions={1}
+  %p1 = f32[8,16]{1,0} parameter(1)
+  ROOT %add.1 = f32[8,16]{1,0} add(%p1, %broadcast.1)
+}
+
+%fused_sum (q0: f32[1024]) -> f32[] {
+  %q0 = f32[1024]{0} parameter(0)
+  %zero = f32[] constant(0)
+  ROOT %reduce.1 = f32[] reduce(%q0, %zero), dimensions={0}, to_apply=%fused_slice
+}
+
+ENTRY %main.2 (flat: f32[1024], y: f32[8,16]) -> (f32[8,16], f32[]) {
+  %flat = f32[1024]{0} parameter(0), metadata={op_name="flat"}
+  %y = f32[8,16]{1,0} parameter(1), metadata={op_name="y"}
+  %loop_add = f32[8,16]{1,0} fusion(%flat, %y), kind=kLoop, calls=%fused_slice, metadata={op_name="jit(g)/blocks_2/attn/add"}
+  %input_reduce = f32[] fusion(%flat), kind=kInput, calls=%fused_sum, metadata={op_name="jit(g)/reduce_sum"}
+  ROOT %tuple = (f32[8,16]{1,0}, f32[]) tuple(%loop_add, %input_reduce)
+}
+"""
+
+
+def test_launch_bytes_counts_operands_results_and_slices():
+    from bench.gpu_kernels import launch_bytes
+
+    known = launch_bytes(_ENTRY)
+    # the GEMM reads x (8x16 bf16) and w (16x32), writes 8x32 (its workspace not counted); each of the
+    # three fusions reads and writes one 8x32 bf16 array
+    assert known["library"] == 2 * (8 * 16 + 16 * 32 + 8 * 32)
+    assert known["fusion"] == 3 * 2 * 2 * (8 * 32)
+    sliced = launch_bytes(_SLICED)
+    # the add reads 16 of flat's 1,024 floats, all of y, and writes 8x16; the reduction reads all of flat
+    assert sliced["fusion"] == 4 * (16 + 2 * 8 * 16) + 4 * (1024 + 1)
+    assert sliced["fusion_by_source"] == {"attn/add": 4 * (16 + 2 * 8 * 16), "jit(g)/reduce_sum": 4 * (1024 + 1)}

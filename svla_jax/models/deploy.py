@@ -17,9 +17,10 @@ the 0-/1-D ones (biases, norm scales, layer scales: 856 of them, 1.8 M values) i
 dtype; `unpack` slices them back inside the jitted function, where XLA fuses each slice into its
 consumer. The matrices stay separate arrays, so no GEMM reads a slice. A bias that XLA moves into a
 cuBLAS GEMM's epilogue is the exception: the GEMM needs it in a buffer of its own, a copy kernel per
-layer (231 of them in the full-size forward), so the towers' linear layers add their biases in the
-elementwise kernel after the GEMM (`lora.Dense(bias_epilogue=False)`; `python -m bench.gpu_kernels`
-counts the kernels). Each vector starts on a 128-byte boundary, as cuBLASLt requires of a GEMM's bias
+layer (231 of them in the full-size forward), so in this layout the towers' linear layers add their
+biases in the elementwise kernel after the GEMM (`SemanticVLAConfig.bias_after_gemm`, which
+`inference_config` sets; `python -m bench.gpu_kernels` counts the kernels). Each vector starts on a
+128-byte boundary, as cuBLASLt requires of a GEMM's bias
 epilogue.
 
 In a control loop the instruction is fixed for the episode: encode it once and pass it to every step.
@@ -35,6 +36,7 @@ one H200 ran the full-size call in 11.4 ms, against 17.2 ms without them (docs/B
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import warnings
 from typing import Any, Callable
@@ -48,8 +50,9 @@ from svla_jax.models.policy import SemanticVLAConfig
 
 
 def inference_config(model_config: SemanticVLAConfig, fuse: bool = True) -> SemanticVLAConfig:
-    """The config that applies `inference_layout`'s params."""
-    model_config = model_config.without_lora()
+    """The config that applies `inference_layout`'s params (the towers' biases added after their GEMMs:
+    `SemanticVLAConfig.bias_after_gemm`, for `pack_vectors`)."""
+    model_config = dataclasses.replace(model_config.without_lora(), bias_after_gemm=True)
     return model_config.with_fused_projections() if fuse else model_config
 
 

@@ -62,11 +62,13 @@ class IDPruner(nn.Module):
     num_vl: int
     noise_std: float = 0.1
     dtype: Any = jnp.float32
+    bias_after_gemm: bool = False  # vit.TransformerBlock's
 
     @nn.compact
     def __call__(self, patches: jax.Array, text: jax.Array, text_mask: jax.Array, train: bool = False):
         """patches [B, N, Dv], text (frozen SigLIP text features) [B, M, Dt], text_mask [B, M]."""
-        projected = Mlp(text.shape[-1], patches.shape[-1], dtype=self.dtype, name="text_proj")(text)
+        projected = Mlp(text.shape[-1], patches.shape[-1], dtype=self.dtype, bias_after_gemm=self.bias_after_gemm,
+                        name="text_proj")(text)
         sim = similarity(patches, projected, text_mask)
         if train and self.noise_std > 0:
             noise = self.noise_std * jax.random.normal(self.make_rng("noise"), sim.shape, sim.dtype)

@@ -31,12 +31,16 @@ class LoRAConfig:
 
     backward: "explicit" (`low_rank_update`'s hand-written backward pass) or "autodiff" (JAX's
     transpose of the two einsums: the same gradients, kept as the baseline for benchmarks).
+    separate_gemms (explicit backward only): the adapter's GEMMs stay apart from the base layer's, which XLA
+    would otherwise merge by concatenating the frozen kernel with lora_a / lora_b at every step; see
+    `low_rank_update`.
     """
 
     rank: int = 0
     alpha: float = 0.0
     targets: str = ""
     backward: str = "explicit"
+    separate_gemms: bool = True
 
     def __post_init__(self):
         if self.rank < 0:
@@ -108,8 +112,11 @@ class Dense(nn.Module):
         if self.lora.applies_to("/".join(self.scope.path)):
             lora_a = self.param("lora_a", torch_linear_init, (fan_in, self.lora.rank), self.param_dtype)
             lora_b = self.param("lora_b", nn.initializers.zeros, (self.lora.rank, self.features), self.param_dtype)
-            update = low_rank_update if self.lora.backward == "explicit" else low_rank_product
-            y = y + update(x, lora_a, lora_b, self.lora.scale, jnp.dtype(self.dtype))
+            if self.lora.backward == "explicit":
+                y = y + low_rank_update(x, lora_a, lora_b, self.lora.scale, jnp.dtype(self.dtype),
+                                        self.lora.separate_gemms)
+            else:
+                y = y + low_rank_product(x, lora_a, lora_b, self.lora.scale, jnp.dtype(self.dtype))
         return y
 
 
@@ -142,13 +149,16 @@ def low_rank_product(x: jax.Array, lora_a: jax.Array, lora_b: jax.Array, scale: 
 
 
 def _low_rank_forward(x, lora_a, lora_b, scale, dtype):
-    """(scale * x @ lora_a @ lora_b, x @ lora_a): the product and its [..., r] intermediate."""
+    """(scale * x @ lora_a @ lora_b, x @ lora_a): the product and its [..., r] intermediate. The scale goes
+    on lora_b's [r, out] (in its conversion to `dtype`), not on the [..., out] product, which XLA then adds
+    to the layer's output inside the GEMM (a multiply after it would be a kernel of its own)."""
     low_rank = jnp.einsum("...i,ir->...r", x, lora_a.astype(dtype))
-    return jnp.einsum("...r,ro->...o", low_rank, lora_b.astype(dtype)) * scale, low_rank
+    return jnp.einsum("...r,ro->...o", low_rank, (lora_b * scale).astype(dtype)), low_rank
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
-def low_rank_update(x: jax.Array, lora_a: jax.Array, lora_b: jax.Array, scale: float, dtype: Any) -> jax.Array:
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4, 5))
+def low_rank_update(x: jax.Array, lora_a: jax.Array, lora_b: jax.Array, scale: float, dtype: Any,
+                    separate_gemms: bool = True) -> jax.Array:
     """scale * x @ lora_a @ lora_b, computed in `dtype`. x: [..., in], lora_a: [in, r], lora_b: [r, out].
 
     `low_rank_product` with a hand-written backward pass. Autodiff's transpose of
@@ -157,17 +167,31 @@ def low_rank_update(x: jax.Array, lora_a: jax.Array, lora_b: jax.Array, scale: f
     adapter gradient in every layer (kernels named after these transposes take ~12 ms of the full-size
     train step's profile, docs/BENCHMARKS.md). Here each gradient is one GEMM that contracts the token
     rows and writes [in, r] / [r, out] directly, accumulated and stored in float32.
+
+    separate_gemms: XLA's dot merger joins GEMMs that share an operand. Here that is x @ kernel with
+    x @ lora_a in the forward pass, and d_y @ kernel^T with d_y @ lora_b^T in the backward, each merged
+    GEMM reading a concatenation of the frozen kernel and an adapter matrix that is rebuilt at every step
+    (a copy of every adapted base weight, forward and backward), its output then sliced. An optimization
+    barrier on x (forward) and on d_y (backward, the adapter's uses only) keeps them apart: the base GEMM's
+    output is a buffer of its own, into which the second cuBLAS GEMM adds the adapter's [..., out] product
+    (beta = 1). One more read of x and of d_y per layer, far fewer bytes per train step
+    (docs/BENCHMARKS.md, "Fewer bytes per train step"). The same values either way.
     """
+    if separate_gemms:
+        x = jax.lax.optimization_barrier(x)
     return low_rank_product(x, lora_a, lora_b, scale, dtype)
 
 
-def _low_rank_fwd(x, lora_a, lora_b, scale, dtype):
-    y, low_rank = _low_rank_forward(x, lora_a, lora_b, scale, dtype)
+def _low_rank_fwd(x, lora_a, lora_b, scale, dtype, separate_gemms):
+    adapter_input = jax.lax.optimization_barrier(x) if separate_gemms else x
+    y, low_rank = _low_rank_forward(adapter_input, lora_a, lora_b, scale, dtype)
     return y, (x, low_rank, lora_a, lora_b)
 
 
-def _low_rank_bwd(scale, dtype, residuals, d_y):
+def _low_rank_bwd(scale, dtype, separate_gemms, residuals, d_y):
     x, low_rank, lora_a, lora_b = residuals
+    if separate_gemms:  # (this d_y is the adapter's; the base layer's input gradient reads the unbarred one)
+        d_y = jax.lax.optimization_barrier(d_y)
     rows = lambda t: t.reshape(-1, t.shape[-1])  # [..., n] -> [tokens, n]: a bitcast
     contract_rows = (((0,), (0,)), ((), ()))
     # the scale goes on the [..., r] and [r, out] products, not on d_y's [..., out]

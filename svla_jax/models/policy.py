@@ -79,6 +79,10 @@ class SemanticVLAConfig:
     remat: bool = False
     remat_policy: str = "nothing_saveable"
     lora: LoRAConfig = NO_LORA
+    # the linear layers of the towers' blocks (the text tower's too), of the Dense-Fusers and of the
+    # ID-Pruner's text projection add their biases after the GEMM, not in its epilogue
+    # (vit.TransformerBlock): the inference layout's setting (deploy.inference_config)
+    bias_after_gemm: bool = False
 
     def __post_init__(self):
         for tower in TOWERS:
@@ -224,20 +228,21 @@ class SemanticVLA(nn.Module):
     def setup(self):
         c = self.config
         dtype, impl = c.compute_dtype, c.attention_impl
-        self.dino = VisionTower(c.dino, c.lora, dtype, impl)
-        self.siglip = VisionTower(c.siglip, c.lora, dtype, impl)
+        self.dino = VisionTower(c.dino, c.lora, dtype, impl, c.bias_after_gemm)
+        self.siglip = VisionTower(c.siglip, c.lora, dtype, impl, c.bias_after_gemm)
         self.llm = Llama(c.llm, c.lora, dtype, impl, c.remat, c.remat_policy)
         if c.text is not None and "id" in (c.dino_pruner, c.siglip_pruner):
-            self.siglip_text = SiglipTextTower(c.text, dtype, impl)
+            self.siglip_text = SiglipTextTower(c.text, dtype, impl, c.bias_after_gemm)
         for tower in TOWERS:
             width, depth = c.tower(tower).width, c.tower(tower).depth
             if c.pruner(tower) == "sa":
                 setattr(self, f"{tower}_pruner", SAPruner(c.num_kept_tokens, width, depth, c.film, dtype))
             elif c.pruner(tower) == "id":
                 setattr(self, f"{tower}_pruner",
-                        IDPruner(c.num_kept_tokens, c.num_vl_tokens, c.similarity_noise_std, dtype))
+                        IDPruner(c.num_kept_tokens, c.num_vl_tokens, c.similarity_noise_std, dtype,
+                                 c.bias_after_gemm))
                 setattr(self, f"{tower}_vl_projector", MLPProjector(c.llm.width, dtype))
-        self.dense_fuser = [DenseFusion(dtype) for _ in c.dense_fuser_pairs]
+        self.dense_fuser = [DenseFusion(dtype, c.bias_after_gemm) for _ in c.dense_fuser_pairs]
         self.projector = FusedProjector(c.llm.width, dtype)
         if c.use_proprio:
             self.proprio_projector = MLPProjector(c.llm.width, dtype)

@@ -13,6 +13,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from svla_jax.models.gelu import gelu
 from svla_jax.models.lora import Dense
 
 
@@ -23,8 +24,8 @@ class FusedProjector(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         """[..., in] -> [..., width]."""
-        x = nn.gelu(Dense(4 * x.shape[-1], dtype=self.dtype, name="fc1")(x), approximate=False)
-        x = nn.gelu(Dense(self.width, dtype=self.dtype, name="fc2")(x), approximate=False)
+        x = gelu(Dense(4 * x.shape[-1], dtype=self.dtype, name="fc1")(x))
+        x = gelu(Dense(self.width, dtype=self.dtype, name="fc2")(x))
         return Dense(self.width, dtype=self.dtype, name="fc3")(x)
 
 
@@ -35,7 +36,7 @@ class MLPProjector(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         """[..., in] -> [..., width]."""
-        x = nn.gelu(Dense(self.width, dtype=self.dtype, name="fc1")(x), approximate=False)
+        x = gelu(Dense(self.width, dtype=self.dtype, name="fc1")(x))
         return Dense(self.width, dtype=self.dtype, name="fc2")(x)
 
 

@@ -37,6 +37,7 @@ class SiglipTextTower(nn.Module):
     config: TextConfig
     dtype: Any = jnp.float32
     attention_impl: str | None = None
+    bias_after_gemm: bool = False  # vit.TransformerBlock's
 
     @nn.compact
     def __call__(self, tokens: jax.Array, mask: jax.Array | None = None) -> tuple[jax.Array, jax.Array]:
@@ -53,7 +54,8 @@ class SiglipTextTower(nn.Module):
         attn_mask = None if mask is None else mask[:, None, None, :].astype(bool)
         for i in range(c.depth):
             x = TransformerBlock(c.num_heads, c.mlp_dim, gelu_approximate=True, norm_eps=c.norm_eps,
-                                 dtype=self.dtype, attention_impl=self.attention_impl, name=f"layers_{i}")(
+                                 dtype=self.dtype, attention_impl=self.attention_impl,
+                                 bias_after_gemm=self.bias_after_gemm, name=f"layers_{i}")(
                                      x, mask=attn_mask)
         x = LayerNorm(epsilon=c.norm_eps, dtype=self.dtype, name="final_layer_norm")(x)
         pooled = Dense(c.projection_dim, dtype=self.dtype, name="head")(x[:, -1])

@@ -19,6 +19,7 @@ import jax
 import jax.numpy as jnp
 
 from svla_jax.models.attention import dot_product_attention
+from svla_jax.models.gelu import gelu
 from svla_jax.models.layer_norm import LayerNorm
 from svla_jax.models.lora import NO_LORA, Dense, LoRAConfig
 from svla_jax.models.sa_pruner import apply_film
@@ -97,13 +98,14 @@ class Mlp(nn.Module):
     gelu_approximate: bool = False
     lora: LoRAConfig = NO_LORA
     dtype: Any = jnp.float32
+    bias_after_gemm: bool = False  # TransformerBlock's
 
     @nn.compact
     def __call__(self, x):
-        # (each bias goes with the GELU / the residual add: lora.Dense's bias_epilogue)
-        x = Dense(self.hidden, lora=self.lora, dtype=self.dtype, bias_epilogue=False, name="fc1")(x)
-        x = nn.gelu(x, approximate=self.gelu_approximate)
-        return Dense(self.out, lora=self.lora, dtype=self.dtype, bias_epilogue=False, name="fc2")(x)
+        dense = lambda features, name: Dense(features, lora=self.lora, dtype=self.dtype,
+                                             bias_epilogue=not self.bias_after_gemm, name=name)
+        x = gelu(dense(self.hidden, "fc1")(x), self.gelu_approximate)
+        return dense(self.out, "fc2")(x)
 
 
 class Attention(nn.Module):
@@ -113,17 +115,19 @@ class Attention(nn.Module):
     lora: LoRAConfig = NO_LORA
     dtype: Any = jnp.float32
     attention_impl: str | None = None
+    bias_after_gemm: bool = False  # TransformerBlock's
 
     @nn.compact
     def __call__(self, x: jax.Array, mask: jax.Array | None = None, kv_length: int | None = None) -> jax.Array:
         """x [B, T, D], mask bool [B, 1, T, T] or None -> [B, T, D]; tokens from kv_length on are padding."""
         batch, length, width = x.shape
-        qkv = Dense(3 * width, lora=self.lora, dtype=self.dtype, bias_epilogue=False, name="qkv")(x)
+        dense = lambda features, name: Dense(features, lora=self.lora, dtype=self.dtype,
+                                             bias_epilogue=not self.bias_after_gemm, name=name)
+        qkv = dense(3 * width, "qkv")(x)
         qkv = qkv.reshape(batch, length, 3, self.num_heads, width // self.num_heads)
         out = dot_product_attention(qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2], mask, self.attention_impl,
                                     kv_length)
-        return Dense(width, lora=self.lora, dtype=self.dtype, bias_epilogue=False, name="proj")(
-            out.reshape(batch, length, width))
+        return dense(width, "proj")(out.reshape(batch, length, width))
 
 
 class TransformerBlock(nn.Module):
@@ -131,6 +135,13 @@ class TransformerBlock(nn.Module):
 
     FiLM (SA-Pruner) sits between attention and MLP, on the residual stream:
     x = x * (1 + gamma) + beta, with gamma, beta [B, D] from the instruction.
+
+    bias_after_gemm: the linear layers add their biases in the elementwise kernel that follows each GEMM
+    (the GELU, the q/k/v split, the residual add and the next LayerNorm) rather than in cuBLAS's
+    epilogue (`lora.Dense.bias_epilogue`). The same values. It pays where the biases are slices of
+    `deploy.pack_vectors`' flat array, which an epilogue needs copied out first (the inference layout:
+    `deploy.inference_config` turns it on); in the train step it costs more bytes than it saves
+    (docs/BENCHMARKS.md, "Fewer bytes per train step").
     """
 
     num_heads: int
@@ -141,6 +152,7 @@ class TransformerBlock(nn.Module):
     lora: LoRAConfig = NO_LORA
     dtype: Any = jnp.float32
     attention_impl: str | None = None
+    bias_after_gemm: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array, film: tuple[jax.Array, jax.Array] | None = None,
@@ -149,11 +161,13 @@ class TransformerBlock(nn.Module):
         width = x.shape[-1]
         norm = lambda name: LayerNorm(epsilon=self.norm_eps, dtype=self.dtype, name=name)
         scale = (lambda name: LayerScale(name=name)) if self.layer_scale else (lambda name: (lambda y: y))
-        attn = Attention(self.num_heads, self.lora, self.dtype, self.attention_impl, name="attn")
+        attn = Attention(self.num_heads, self.lora, self.dtype, self.attention_impl, self.bias_after_gemm,
+                         name="attn")
         x = x + scale("ls1")(attn(norm("norm1")(x), mask, kv_length))
         if film is not None:
             x = apply_film(x, *film)
-        mlp = Mlp(self.mlp_dim, width, self.gelu_approximate, self.lora, self.dtype, name="mlp")
+        mlp = Mlp(self.mlp_dim, width, self.gelu_approximate, self.lora, self.dtype, self.bias_after_gemm,
+                  name="mlp")
         return x + scale("ls2")(mlp(norm("norm2")(x)))
 
 
@@ -187,6 +201,7 @@ class VisionTower(nn.Module):
     lora: LoRAConfig = NO_LORA
     dtype: Any = jnp.float32
     attention_impl: str | None = None
+    bias_after_gemm: bool = False  # TransformerBlock's
 
     def setup(self):
         c = self.config
@@ -200,7 +215,7 @@ class VisionTower(nn.Module):
                                     jnp.float32)
         self.blocks = [
             TransformerBlock(c.num_heads, c.mlp_dim, c.layer_scale, c.gelu_approximate, c.norm_eps, self.lora,
-                             self.dtype, self.attention_impl)
+                             self.dtype, self.attention_impl, self.bias_after_gemm)
             for _ in range(c.depth)
         ]
         self.norm = LayerNorm(epsilon=c.norm_eps, dtype=self.dtype)
