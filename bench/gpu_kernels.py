@@ -58,6 +58,19 @@ _NO_LAUNCH = {"parameter", "tuple", "get-tuple-element", "bitcast", "constant", 
 _INSTRUCTION = re.compile(r"^\s*(?:ROOT )?%(\S+) = .+? ([a-z][\w-]*)\(")
 
 
+def _source_name(line: str) -> str:
+    """An HLO instruction's op: the last two parts of its JAX name stack, layer numbers folded ("mlp/mul",
+    "attn/slice"), or "?" without metadata."""
+    source = re.search(r'op_name="([^"]*)"', line)
+    return "/".join(re.sub(r"_\d+\b", "_N", source.group(1)).split("/")[-2:]) if source else "?"
+
+
+def _result_and_operands(line: str, op: str) -> tuple[str, list[str]]:
+    """An HLO instruction line whose op is `op` -> (its result type, its operands' names)."""
+    result, call = line.split(" = ", 1)[1].split(f" {op}(", 1)
+    return result, re.findall(r"%([\w.\-]+)", call.split(")", 1)[0])
+
+
 def count_launches(hlo_text: str) -> dict:
     """Optimised HLO text -> {"total", "by_kind": {kind: n}, "by_source": {(kind, source): n}} over the
     entry computation's instructions (a while loop, which this policy has none of, counts once)."""
@@ -75,11 +88,8 @@ def count_launches(hlo_text: str) -> dict:
             kind = "cc:" + re.search(r'custom_call_target="([^"]*)"', line).group(1)
         else:
             kind = op
-        source = re.search(r'op_name="([^"]*)"', line)
-        # the op's last two name-stack parts, layer numbers folded: "mlp/mul", "attn/slice"
-        parts = re.sub(r"_\d+\b", "_N", source.group(1)).split("/")[-2:] if source else ["?"]
         by_kind[kind] += 1
-        by_source[(kind, "/".join(parts))] += 1
+        by_source[(kind, _source_name(line))] += 1
     return {"total": sum(by_kind.values()), "by_kind": dict(by_kind.most_common()),
             "by_source": {f"{kind} {source}": n for (kind, source), n in by_source.most_common()}}
 
@@ -121,11 +131,10 @@ def _parameter_reads(body: list[str]) -> dict[int, int]:
         if not match:
             continue
         name, op = match.groups()
-        types[name] = line.split(" = ", 1)[1].split(f" {op}(", 1)[0]
-        operands = line.split(f" {op}(", 1)[1].split(")", 1)[0]
+        types[name], operands = _result_and_operands(line, op)
         if op == "parameter":
-            parameters[name] = int(operands)
-        for operand in re.findall(r"%([\w.\-]+)", operands):
+            parameters[name] = int(line.split(f" {op}(", 1)[1].split(")", 1)[0])
+        for operand in operands:
             users[operand].append((op, name))
     reads = {}
     for name, number in parameters.items():
@@ -150,11 +159,10 @@ def launch_bytes(hlo_text: str) -> dict:
         if not match:
             continue
         name, op = match.groups()
-        result_type = line.split(" = ", 1)[1].split(f" {op}(", 1)[0]
+        result_type, operands = _result_and_operands(line, op)
         types[name] = result_type
         if op in _NO_LAUNCH:
             continue
-        operands = re.findall(r"%([\w.\-]+)", line.split(f" {op}(", 1)[1].split(")", 1)[0])
         sizes = [_array_bytes(types.get(operand, "")) for operand in operands]
         called = re.search(r"calls=%([\w.\-]+)", line)
         if op == "fusion" and called and called.group(1) in bodies:
@@ -166,9 +174,7 @@ def launch_bytes(hlo_text: str) -> dict:
             library += moved
         else:
             fusion += moved
-            source = re.search(r'op_name="([^"]*)"', line)
-            parts = re.sub(r"_\d+\b", "_N", source.group(1)).split("/")[-2:] if source else ["?"]
-            by_source["/".join(parts)] += moved
+            by_source[_source_name(line)] += moved
     return {"fusion": fusion, "library": library, "fusion_by_source": dict(by_source.most_common())}
 
 
@@ -195,14 +201,14 @@ def abstract_h100():
 
 def _compiled_record(lowered, **fields) -> dict:
     """Compile a program lowered for the abstract H100; its JSON record: `fields`, the compile time, the
-    flags and jax version it was compiled under, and count_launches' counts."""
+    flags and jax version it was compiled under, count_launches' counts and launch_bytes' bytes."""
     import jax
 
     start = time.time()
-    compiled = lowered.compile()
+    hlo_text = lowered.compile().as_text()
     return dict(bench="gpu_kernels", **fields, target="NVIDIA H100 80GB HBM3 (abstract, no autotuning)",
                 compile_s=round(time.time() - start, 1), xla_flags=os.environ.get("XLA_FLAGS", ""),
-                jax=jax.__version__, **count_launches(compiled.as_text()), **_in_gb(launch_bytes(compiled.as_text())))
+                jax=jax.__version__, **count_launches(hlo_text), **_in_gb(launch_bytes(hlo_text)))
 
 
 def forward_launches(name: str, batch_size: int, packed: bool, prompt_len: int = 24) -> dict:

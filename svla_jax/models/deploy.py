@@ -20,8 +20,7 @@ cuBLAS GEMM's epilogue is the exception: the GEMM needs it in a buffer of its ow
 layer (231 of them in the full-size forward), so in this layout the towers' linear layers add their
 biases in the elementwise kernel after the GEMM (`SemanticVLAConfig.bias_after_gemm`, which
 `inference_config` sets; `python -m bench.gpu_kernels` counts the kernels). Each vector starts on a
-128-byte boundary, as cuBLASLt requires of a GEMM's bias
-epilogue.
+128-byte boundary, as cuBLASLt requires of a GEMM's bias epilogue.
 
 In a control loop the instruction is fixed for the episode: encode it once and pass it to every step.
 

@@ -6,8 +6,7 @@ Differentiated by JAX, jax.nn.gelu keeps two residuals of x's size for the backw
 (or tanh) term, and in a train step XLA's forward GELU kernel writes both. Here the backward pass
 recomputes the term from x in float32, so the forward writes one residual fewer and the backward reads
 one fewer: one [tokens, mlp_dim] tensor each way per tower MLP (docs/BENCHMARKS.md, "Fewer bytes per
-train step").
-The forward values are jax.nn.gelu's.
+train step"). The forward values are jax.nn.gelu's.
 """
 from __future__ import annotations
 

@@ -177,9 +177,7 @@ def low_rank_update(x: jax.Array, lora_a: jax.Array, lora_b: jax.Array, scale: f
     (beta = 1). One more read of x and of d_y per layer, far fewer bytes per train step
     (docs/BENCHMARKS.md, "Fewer bytes per train step"). The same values either way.
     """
-    if separate_gemms:
-        x = jax.lax.optimization_barrier(x)
-    return low_rank_product(x, lora_a, lora_b, scale, dtype)
+    return _low_rank_fwd(x, lora_a, lora_b, scale, dtype, separate_gemms)[0]
 
 
 def _low_rank_fwd(x, lora_a, lora_b, scale, dtype, separate_gemms):

@@ -92,6 +92,12 @@ class LayerScale(nn.Module):
         return x * gamma.astype(x.dtype)
 
 
+def _block_dense(module: nn.Module, features: int, name: str) -> Dense:
+    """A linear layer of Mlp or Attention, with the module's LoRA, dtype and bias placement."""
+    return Dense(features, lora=module.lora, dtype=module.dtype, bias_epilogue=not module.bias_after_gemm,
+                 name=name)
+
+
 class Mlp(nn.Module):
     hidden: int
     out: int
@@ -102,10 +108,8 @@ class Mlp(nn.Module):
 
     @nn.compact
     def __call__(self, x):
-        dense = lambda features, name: Dense(features, lora=self.lora, dtype=self.dtype,
-                                             bias_epilogue=not self.bias_after_gemm, name=name)
-        x = gelu(dense(self.hidden, "fc1")(x), self.gelu_approximate)
-        return dense(self.out, "fc2")(x)
+        x = gelu(_block_dense(self, self.hidden, "fc1")(x), self.gelu_approximate)
+        return _block_dense(self, self.out, "fc2")(x)
 
 
 class Attention(nn.Module):
@@ -121,13 +125,11 @@ class Attention(nn.Module):
     def __call__(self, x: jax.Array, mask: jax.Array | None = None, kv_length: int | None = None) -> jax.Array:
         """x [B, T, D], mask bool [B, 1, T, T] or None -> [B, T, D]; tokens from kv_length on are padding."""
         batch, length, width = x.shape
-        dense = lambda features, name: Dense(features, lora=self.lora, dtype=self.dtype,
-                                             bias_epilogue=not self.bias_after_gemm, name=name)
-        qkv = dense(3 * width, "qkv")(x)
+        qkv = _block_dense(self, 3 * width, "qkv")(x)
         qkv = qkv.reshape(batch, length, 3, self.num_heads, width // self.num_heads)
         out = dot_product_attention(qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2], mask, self.attention_impl,
                                     kv_length)
-        return dense(width, "proj")(out.reshape(batch, length, width))
+        return _block_dense(self, width, "proj")(out.reshape(batch, length, width))
 
 
 class TransformerBlock(nn.Module):
