@@ -31,7 +31,12 @@ def load_config(spec: str, overrides: Iterable[str] = ()) -> ml_collections.Conf
     module_spec.loader.exec_module(module)
     if not hasattr(module, "get_config"):
         raise ConfigError(f"{path} defines no get_config(variant)")
-    config = module.get_config(variant)
+    try:
+        config = module.get_config(variant)
+    except ConfigError:
+        raise
+    except ValueError as error:  # e.g. an unknown variant: reported like a bad key, not as a traceback
+        raise ConfigError(f"{path}: {error}") from error
     for override in overrides:
         apply_override(config, override)
     return config

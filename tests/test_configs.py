@@ -61,7 +61,7 @@ def test_overrides_are_typed():
 
 
 def test_unknown_variant_and_file():
-    with pytest.raises(ValueError, match=r"valid variants: \['', 'tiny'\]"):
+    with pytest.raises(ConfigError, match=r"valid variants: \['', 'tiny'\]"):
         load_config(config_path("semanticvla", "huge"))
     with pytest.raises(ConfigError, match="configs/ has"):
         load_config("configs/nope.py")

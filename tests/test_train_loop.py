@@ -257,6 +257,10 @@ def test_cli_reports_a_bad_config_key(tmp_path, capsys):
 
     code = main.main(["--config", config_path("semanticvla"), "--workdir", str(tmp_path), "--config.train.nope=1"])
     assert code == 2 and "unknown config key 'train.nope'" in capsys.readouterr().err
+    code = main.main(["--config", config_path("semanticvla", "tiyn"), "--workdir", str(tmp_path)])
+    err = capsys.readouterr().err
+    assert code == 2 and err.startswith("error: ") and "valid variants: ['', 'tiny']" in err
+    assert "Traceback" not in err
 
 
 def test_init_from_a_ported_checkpoint(tmp_path):
