@@ -32,3 +32,14 @@ jax.config.update("jax_compilation_cache_dir", str(_CACHE))
 # to store than that would save.
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0 if _OPTIMIZE else 0.0)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+
+def pytest_collection_modifyitems(config, items):
+    """Each test file is one pytest-xdist group (`make test` runs `--dist loadgroup`), so a file's module
+    fixtures are built once, as under loadfile; a file that marks itself with a shared `xdist_group` runs
+    in one worker with the other files of that group, never beside them."""
+    import pytest
+
+    for item in items:
+        if not any(item.iter_markers("xdist_group")):
+            item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))

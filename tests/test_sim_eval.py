@@ -14,6 +14,9 @@ from svla_jax.data.write import write_dataset
 
 from model_helpers import ROOT, config_path
 
+# ~12 GB with eval.main's two worker processes: never beside test_sim_render.py (conftest, sim_memory)
+pytestmark = pytest.mark.xdist_group("sim_memory")
+
 TRAIN_SCRIPT = """
 import sys
 sys.path.insert(0, {tests!r})
