@@ -2,6 +2,8 @@
 import os
 import pathlib
 
+import pytest
+
 os.environ.setdefault("HF_HUB_OFFLINE", "1")
 os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "2")
@@ -38,8 +40,6 @@ def pytest_collection_modifyitems(config, items):
     """Each test file is one pytest-xdist group (`make test` runs `--dist loadgroup`), so a file's module
     fixtures are built once, as under loadfile; a file that marks itself with a shared `xdist_group` runs
     in one worker with the other files of that group, never beside them."""
-    import pytest
-
     for item in items:
         if not any(item.iter_markers("xdist_group")):
             item.add_marker(pytest.mark.xdist_group(item.nodeid.split("::")[0]))

@@ -8,9 +8,9 @@ import pytest
 
 from svla_jax.sim import make_env
 
-# ~6 GB resident and 10.4 GB at its peak (each MJX-warp render context of this scene holds its textures and
-# mesh BVH, ~0.8 GB): never beside test_sim_eval.py (~12 GB with its worker processes) in CI's 24 GiB, where
-# the two together were OOM-killed
+# ~6 GB resident and 10.4 GB at its peak (an env's first render, which builds its render contexts and kernels,
+# takes ~2.4 GB, and test_single_world_env_renders_an_unbatched_state builds a second env): never beside
+# test_sim_eval.py (~12 GB with its worker processes) in CI's 24 GiB, where the two together were OOM-killed
 pytestmark = pytest.mark.xdist_group("sim_memory")
 
 SIZE = 32
