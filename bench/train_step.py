@@ -23,8 +23,10 @@ Figures per measurement: step_ms (median of --steps timed steps after warm-up, e
 samples_per_s, pipelined_step_ms / pipelined_samples_per_s (--steps more steps dispatched back to back,
 one sync at the end: a training loop's steady state, host work overlapping the device's),
 peak_memory_gib (device allocator peak), and for JAX: model_tflops_per_step (XLA's cost analysis of
-the lowered step: the FLOPs of the program as written), mfu (= those FLOPs / step time / the chip's
-dense bf16 peak), compile_s. `--flops-only` prints the FLOPs without weights or compiling (any machine).
+the lowered step; on an accelerator, of the same step lowered for the CPU with XLA's attention, no token
+padding and no remat, counted in a subprocess while the device measures, since jax 0.11.2's GPU lowering
+counts 0), lowered_tflops_per_step (this backend's count of the step as run),
+mfu (= model FLOPs / step time / the chip's dense bf16 peak), compile_s. `--flops-only` prints the FLOPs without weights or compiling (any machine).
 `--devices N --fsdp F` runs the JAX step over an (N / F, F) (data, fsdp) mesh with --batch per device
 (bench/train_scaling.py sweeps it for issue 8); XLA cost analysis then counts FLOPs per device.
 No tensorflow or ml_collections imports: the model config is built here (same values as
@@ -121,6 +123,37 @@ def _flops(cost) -> float:
     return float(cost.get("flops", 0.0)) if cost else 0.0
 
 
+def start_reference_flops(step_kind: str, global_batch: int, tiny: bool, lora_backward: str) -> subprocess.Popen:
+    """Count the step's model FLOPs in a CPU subprocess while the accelerator measures: the step as written
+    with XLA's attention, unpadded tokens (`--sequence-multiple 1`) and no remat, lowered, never compiled.
+
+    On jax 0.11.2's GPU backend, the cost analysis of the lowered step reports 0 FLOPs, with XLA's attention
+    as with cuDNN's (H100, 2026-12-22; the 2026-12-15 runs still had a count), and padding or remat would
+    count work that is not the model's; the CPU lowering of the same step counts every dot (97.9 TFLOP at
+    batch 16, ~50 s on 2 cores)."""
+    command = [sys.executable, "-m", "bench.train_step", "--one", step_kind, "--flops-only", "--batch",
+               str(global_batch), "--sequence-multiple", "1", "--lora-backward", lora_backward,
+               "--out", os.path.join(os.environ.get("TMPDIR", "/tmp"), f"svla_flops_{os.getpid()}")]
+    env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="")
+    return subprocess.Popen(command + (["--tiny"] if tiny else []), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True, env=env)
+
+
+def finish_reference_flops(proc: subprocess.Popen, timeout: float = 600) -> float:
+    """The global model FLOPs per step that start_reference_flops' subprocess printed (0.0 if it failed)."""
+    try:
+        output, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        print(f"reference FLOP count timed out after {timeout} s: no MFU", file=sys.stderr)
+        return 0.0
+    for line in reversed(output.splitlines()):
+        if line.startswith("{"):
+            return float(json.loads(line)["model_flops_per_step"])
+    print(f"reference FLOP count failed (exit {proc.returncode}): no MFU\n{output[-2000:]}", file=sys.stderr)
+    return 0.0
+
+
 def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, devices: int = 1,
               fsdp: int = 1, flops_only: bool = False, profile: str | None = None,
               sequence_multiple: int | None = None, lora_backward: str = "explicit") -> dict:
@@ -184,6 +217,8 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
     from train.step import batch_sharding
 
     batch = jax.device_put(batch, batch_sharding(mesh))  # placed once, as the data pipeline delivers it
+    reference_flops = None if flops_only or jax.default_backend() == "cpu" else \
+        start_reference_flops(step_kind, batch_size, tiny, lora_backward)
     lowered = step.lower(abstract_state, batch, key)
     # FLOPs of the step as written (XLA's cost analysis of the lowered, unoptimised HLO: every dot counted at
     # 2 FLOPs per multiply-add). The compiled program's own analysis misses the GEMMs XLA hands to cuBLAS
@@ -224,6 +259,9 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
     device = jax.devices()[0]
     peaks = [(d.memory_stats() or {}).get("peak_bytes_in_use", 0) for d in mesh.devices.flat]
     peak = peak_flops(device.device_kind)
+    lowered_flops = model_flops
+    if reference_flops is not None:  # the CPU count is of the global batch: per device, as cost analysis counts
+        model_flops = finish_reference_flops(reference_flops) / devices
     # cost_analysis counts the whole SPMD program per device: FLOPs per device per step
     n_trainable = sum(x.size for x in jax.tree.leaves(abstract_state.trainable))
     n_total = n_trainable + sum(x.size for x in jax.tree.leaves(abstract_state.frozen))
@@ -236,6 +274,8 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
         samples_per_s=round(batch_size / step_s, 2), compile_s=round(compile_s, 1), init_s=round(init_s, 1),
         pipelined_step_ms=round(1e3 * pipelined_s, 2), pipelined_samples_per_s=round(batch_size / pipelined_s, 2),
         model_tflops_per_step=round(model_flops / 1e12, 3),
+        model_flops_counted_by="cpu lowering, xla attention, unpadded" if reference_flops is not None else "lowering",
+        lowered_tflops_per_step=round(lowered_flops / 1e12, 3),
         compiled_xla_tflops_per_step=round(compiled_flops / 1e12, 3),
         model_tflops_per_s=round(model_flops / step_s / 1e12, 1),
         mfu=round(model_flops / step_s / peak, 4) if peak and model_flops else None,

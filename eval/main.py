@@ -16,6 +16,7 @@ Exit status: 0 done, 2 bad arguments or checkpoint.
 from __future__ import annotations
 
 import argparse
+import os
 import pathlib
 import sys
 
@@ -125,6 +126,10 @@ def main(argv: list[str] | None = None) -> int:
 
     cpu_flags.apply()  # before JAX starts (a no-op once it has)
     cpu_flags.quiet_warp()
+    # Warp's buffers and CUDA graphs live outside XLA's pool: a preallocated pool (90% in bench/gpu_run.sh)
+    # left too little at 2048 worlds on an 80 GB H100 (2026-12-22, "Warp CUDA error 2: out of memory");
+    # without preallocation 2048-8192 worlds ran. Set XLA_PYTHON_CLIENT_PREALLOCATE=true to override.
+    os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     argv = sys.argv[1:] if argv is None else list(argv)
     args, overrides = parse(argv)
     from eval.report import (append_result, plot_success_rates, read_results, save_task_pictures, summarize,

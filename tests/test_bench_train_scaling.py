@@ -46,6 +46,17 @@ def test_flops_only_counts_the_whole_lora_step():
     assert abs(flops[4] / flops[2] - 2.0) < 0.01
 
 
+def test_accelerator_mfu_counts_flops_in_a_cpu_subprocess():
+    """The FLOP count an accelerator run divides by (start_reference_flops: the step lowered for the CPU
+    in a subprocess, XLA attention, unpadded) equals --flops-only of that step in this process, for the
+    whole policy at tiny size."""
+    proc = train_step.start_reference_flops("jax", global_batch=2, tiny=True, lora_backward="explicit")
+    counted = train_step.finish_reference_flops(proc, timeout=300)
+    here = train_step.bench_jax("jax", batch_size=2, steps=1, tiny=True, remat=False, flops_only=True,
+                                sequence_multiple=1)["model_flops_per_step"]
+    assert counted > 0 and counted == here, (counted, here)
+
+
 def test_measurement_names_select_the_step_and_attention_kernel():
     assert train_step.split_which("jax") == ("jax", None)
     assert train_step.split_which("jax_cudnn") == ("jax", "cudnn")

@@ -33,9 +33,9 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 
 IMPLEMENTATIONS = ("auto", "xla", "pallas")
-# Outside use(...): XLA's path, until the Pallas kernel has been compiled and timed on a GPU (so far it
-# is checked on the CPU only: Pallas's interpreter and the lowering to Triton IR; docs/BENCHMARKS.md).
-# bench.latency --int8-matmul auto|pallas and use("auto") opt in.
+# Outside use(...): XLA's path. Timed on an H100 (2026-12-22, default tilings), the Pallas kernel made the
+# batch-1 forward slower than bf16 (13.98 against 10.97 ms; docs/BENCHMARKS.md), so it stays opt-in:
+# bench.latency --int8-matmul auto|pallas and use("auto").
 DEFAULT_IMPLEMENTATION = "xla"
 # 2 x rows FLOPs per int8 weight byte: at 256 rows that is the H100's bf16 ridge (989 TFLOP/s over 3.35 TB/s)
 WEIGHT_BOUND_ROWS = 256
