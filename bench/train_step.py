@@ -25,8 +25,9 @@ one sync at the end: a training loop's steady state, host work overlapping the d
 peak_memory_gib (device allocator peak), and for JAX: model_tflops_per_step (XLA's cost analysis of
 the lowered step; on an accelerator, of the same step lowered for the CPU with XLA's attention, no token
 padding and no remat, counted in a subprocess while the device measures, since jax 0.11.2's GPU lowering
-counts 0), lowered_tflops_per_step (this backend's count of the step as run),
-mfu (= model FLOPs / step time / the chip's dense bf16 peak), compile_s. `--flops-only` prints the FLOPs without weights or compiling (any machine).
+counts 0), lowered_tflops_per_step (this backend's count of the step as run), mfu (= model FLOPs /
+step time / the chip's dense bf16 peak), compile_s. `--flops-only` prints the FLOPs without weights or
+compiling (any machine).
 `--devices N --fsdp F` runs the JAX step over an (N / F, F) (data, fsdp) mesh with --batch per device
 (bench/train_scaling.py sweeps it for issue 8); XLA cost analysis then counts FLOPs per device.
 No tensorflow or ml_collections imports: the model config is built here (same values as
