@@ -36,6 +36,7 @@ configs/common.py's semanticvla()).
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import pathlib
@@ -51,7 +52,8 @@ PEAK_BF16_FLOPS = {"H100": 989.4e12, "H200": 989.4e12, "A100": 312e12}  # dense,
 
 
 def model_config(tiny: bool, remat: bool = False, attention_impl: str | None = None,
-                 sequence_multiple: int | None = None, lora_backward: str = "explicit"):
+                 sequence_multiple: int | None = None, lora_backward: str = "explicit",
+                 lora_separate_gemms: bool = True):
     from svla_jax.models.llama import llama2_7b
     from svla_jax.models.lora import LoRAConfig
     from svla_jax.models.policy import SemanticVLAConfig
@@ -71,7 +73,8 @@ def model_config(tiny: bool, remat: bool = False, attention_impl: str | None = N
         llm = dataclasses.replace(llm, vocab_size=1024, width=64, depth=2, num_heads=4, num_kv_heads=2, mlp_dim=128)
         lora, pairs = LoRAConfig(rank=4, alpha=8.0, targets=LORA_TARGETS), ((0, 0),)
     return SemanticVLAConfig(dino=dino, siglip=siglip, text=text, llm=llm, dense_fuser_pairs=pairs, dtype=dtype,
-                             lora=dataclasses.replace(lora, backward=lora_backward), remat=remat,
+                             lora=dataclasses.replace(lora, backward=lora_backward,
+                                                       separate_gemms=lora_separate_gemms), remat=remat,
                              attention_impl=attention_impl, sequence_multiple=sequence_multiple)
 
 
@@ -157,7 +160,8 @@ def finish_reference_flops(proc: subprocess.Popen, timeout: float = 600) -> floa
 
 def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, devices: int = 1,
               fsdp: int = 1, flops_only: bool = False, profile: str | None = None,
-              sequence_multiple: int | None = None, lora_backward: str = "explicit") -> dict:
+              sequence_multiple: int | None = None, lora_backward: str = "explicit",
+              lora_separate_gemms: bool = True) -> dict:
     """batch_size is per device: the global batch is batch_size * devices, over a (devices / fsdp, fsdp)
     ('data', 'fsdp') mesh of the first `devices` devices."""
     import jax
@@ -173,7 +177,7 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
     from train.step import jit_train_step, make_train_step
 
     step_kind, attention_impl = split_which(which)
-    cfg = model_config(tiny, remat, attention_impl, sequence_multiple, lora_backward)
+    cfg = model_config(tiny, remat, attention_impl, sequence_multiple, lora_backward, lora_separate_gemms)
     opt, schedule = optim.make_optimizer(train_config()), optim.learning_rate_schedule(train_config())
     key = jax.random.PRNGKey(0)
     if devices > len(jax.devices()) or devices % fsdp:
@@ -189,7 +193,7 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
         step_fn = make_train_step(model, opt, schedule)
         mask_of = lambda params: trainable_mask(params, cfg)
     else:  # the LLM alone, LoRA on all its linears, loss on the action placeholders' hidden states
-        llm = Llama(cfg.llm, cfg.lora.__class__(cfg.lora.rank, cfg.lora.alpha, r".*layers_\d+/"),
+        llm = Llama(cfg.llm, dataclasses.replace(cfg.lora, targets=r".*layers_\d+/"),  # (--lora-* flags kept)
                     cfg.compute_dtype, cfg.attention_impl, remat)
         valid = jnp.ones((batch_size, seq_len), bool)
         start = cfg.action_start(prompt_len)
@@ -270,7 +274,8 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
         which=which, attention_impl=attention_impl or "default", device=device.device_kind, jax=jax.__version__, batch=batch_size,
         batch_per_device=per_device_batch, devices=devices, mesh=dict(data=devices // fsdp, fsdp=fsdp),
         llm_seq_len=seq_len, sequence_multiple=cfg.token_multiple if step_kind == "jax" else None,
-        remat=remat, lora_backward=cfg.lora.backward, params_total=int(n_total), params_trainable=int(n_trainable),
+        remat=remat, lora_backward=cfg.lora.backward, lora_separate_gemms=cfg.lora.separate_gemms,
+        params_total=int(n_total), params_trainable=int(n_trainable),
         step_ms=round(1e3 * step_s, 2), step_ms_all=[round(1e3 * t, 2) for t in times],
         samples_per_s=round(batch_size / step_s, 2), compile_s=round(compile_s, 1), init_s=round(init_s, 1),
         pipelined_step_ms=round(1e3 * pipelined_s, 2), pipelined_samples_per_s=round(batch_size / pipelined_s, 2),
@@ -386,6 +391,9 @@ def main(argv=None) -> int:
                         "sequences padded once to a multiple of it; default: the config's auto, 8 with cuDNN)")
     parser.add_argument("--lora-backward", default="explicit", choices=("explicit", "autodiff"),
                         help="JAX steps: LoRA's backward pass (svla_jax/models/lora.py; autodiff is the baseline)")
+    parser.add_argument("--lora-separate-gemms", default="on", choices=("on", "off"),
+                        help="JAX steps, explicit backward: keep the adapter's GEMMs apart from the base layer's "
+                        "(model.lora.separate_gemms; off lets XLA's dot merger join them, the 0e78e57 layout)")
     parser.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one measurement in this process
     parser.add_argument("--timeout", type=int, default=400, help="seconds per measurement")
     args = parser.parse_args(argv)
@@ -399,7 +407,7 @@ def main(argv=None) -> int:
         else:
             result = bench_jax(args.one, args.batch, args.steps, args.tiny, args.remat, args.devices, args.fsdp,
                                args.flops_only, os.path.join(args.profile, args.one) if args.profile else None,
-                               args.sequence_multiple, args.lora_backward)
+                               args.sequence_multiple, args.lora_backward, args.lora_separate_gemms == "on")
         (out / f"{args.one}.json").write_text(json.dumps(result, indent=1))
         print(json.dumps(result), flush=True)
         return 0
@@ -415,7 +423,7 @@ def main(argv=None) -> int:
             + ["--devices", str(args.devices), "--fsdp", str(args.fsdp)] \
             + (["--profile", args.profile] if args.profile else []) \
             + (["--sequence-multiple", str(args.sequence_multiple)] if args.sequence_multiple else []) \
-            + ["--lora-backward", args.lora_backward]
+            + ["--lora-backward", args.lora_backward, "--lora-separate-gemms", args.lora_separate_gemms]
         started = time.time()
         try:
             proc = subprocess.run(command, capture_output=True, text=True, timeout=args.timeout, env=dict(os.environ))
