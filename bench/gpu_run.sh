@@ -216,3 +216,13 @@ case "$part" in
 esac
 tail -n 5 "$OUT"/*.log
 cat "$OUT/status.txt"
+# A device call brings back at most 8 files of at most 16 MiB each. The probe writes 11, and on
+# 2026-12-22 the cuBLAS mode's profile was among those left behind. Past 8, the logs, gpu.csv and
+# status.txt travel as one xz archive (already printed above), so the results and traces come back.
+# A file over 16 MiB stays behind too (sim_speed.log, with Warp's per-step solver warnings, on 2026-12-22)
+find "$OUT" -type f -size +15M ! -name '*.xz' -exec xz -T0 {} \;
+files=$(find "$OUT" -type f | wc -l)
+if [ "$files" -gt 8 ]; then
+  (cd "$OUT" && tar -cJf logs.tar.xz -- *.log gpu.csv status.txt 2>/dev/null && rm -f -- *.log gpu.csv status.txt)
+  echo "$files files under \$OUT: logs, gpu.csv and status.txt packed into logs.tar.xz"
+fi
