@@ -177,7 +177,7 @@ case "$part" in
     # per adapter gradient that lora.low_rank_update removes)
     [ -n "${LORA_BASELINE:-}" ] && train_baseline lora_autodiff --lora-backward autodiff
     # LORA_MERGED=1: the adapter's GEMMs left to XLA's dot merger (model.lora.separate_gemms=False; the
-    # byte count's step 4 undone): with LORA_BASELINE, the two switches that 2026-12-22's H100 run left open
+    # byte count's steps 2 and 4 undone): with LORA_BASELINE, the two switches that 2026-12-22's H100 run left open
     [ -n "${LORA_MERGED:-}" ] && train_baseline lora_merged --lora-separate-gemms off
     # BASELINE_TREE=DIR: the same step from an earlier commit's code, on the same machine: DIR is a git worktree
     # of it, carried with the call (git worktree add .baseline_tree REV; echo .baseline_tree >> .git/info/exclude;
