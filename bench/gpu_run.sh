@@ -198,8 +198,9 @@ case "$part" in
     for _ in $(seq 60); do pgrep -f "out /root/sim_warm.json" > /dev/null || break; sleep 5; done
     [ -e /root/sim_warm.log ] && cp /root/sim_warm.log /root/sim_warm.json "$OUT/" 2>/dev/null
     # no preallocation: Warp allocates its buffers and CUDA graphs outside XLA's pool, and the 10% that
-    # XLA's default 90% leaves on an 80 GB H100 is too little at 2048 worlds (2026-12-22: "Warp CUDA
-    # error 2: out of memory" in wp_cuda_graph_create_exec; the H200's 14 GB sufficed)
+    # this script's 90% pool (XLA_PYTHON_CLIENT_MEM_FRACTION, set at the top) leaves on an 80 GB H100 is
+    # too little at 2048 worlds (2026-12-22: "Warp CUDA error 2: out of memory" in
+    # wp_cuda_graph_create_exec; the H200's 14 GB sufficed)
     export MUJOCO_GL=egl XLA_PYTHON_CLIENT_PREALLOCATE=false
     # SIM_RENDER_CACHE: on,off (default) times the static background cache against full traces
     # SIM_NJMAX: constraint rows per world, comma list (default 1024), e.g. 1024,512
