@@ -176,9 +176,9 @@ case "$part" in
     # LORA_BASELINE=1: LoRA's backward left to autodiff (model.lora.backward=autodiff: the transpose + convert
     # per adapter gradient that lora.low_rank_update removes)
     [ -n "${LORA_BASELINE:-}" ] && train_baseline lora_autodiff --lora-backward autodiff
-    # LORA_MERGED=1: the adapter's GEMMs left to XLA's dot merger (model.lora.separate_gemms=False; the
-    # byte count's steps 2 and 4 undone): with LORA_BASELINE, the two switches that 2026-12-22's H100 run left open
-    [ -n "${LORA_MERGED:-}" ] && train_baseline lora_merged --lora-separate-gemms off
+    # LORA_SEPARATE=1: the adapter's GEMMs kept apart from the base layer's (model.lora.separate_gemms=True, the
+    # byte count's steps 2 and 4; the default until 2026-12-22's H100 run timed it 1.9% slower)
+    [ -n "${LORA_SEPARATE:-}" ] && train_baseline lora_separate --lora-separate-gemms on
     # BASELINE_TREE=DIR: the same step from an earlier commit's code, on the same machine: DIR is a git worktree
     # of it, carried with the call (git worktree add .baseline_tree REV; echo .baseline_tree >> .git/info/exclude;
     # git -C .baseline_tree rev-parse --short HEAD > .baseline_tree/REV; carry [".baseline_tree", ".gpu_site"]);

@@ -53,7 +53,7 @@ PEAK_BF16_FLOPS = {"H100": 989.4e12, "H200": 989.4e12, "A100": 312e12}  # dense,
 
 def model_config(tiny: bool, remat: bool = False, attention_impl: str | None = None,
                  sequence_multiple: int | None = None, lora_backward: str = "explicit",
-                 lora_separate_gemms: bool = True):
+                 lora_separate_gemms: bool = False):
     from svla_jax.models.llama import llama2_7b
     from svla_jax.models.lora import LoRAConfig
     from svla_jax.models.policy import SemanticVLAConfig
@@ -161,7 +161,7 @@ def finish_reference_flops(proc: subprocess.Popen, timeout: float = 600) -> floa
 def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, devices: int = 1,
               fsdp: int = 1, flops_only: bool = False, profile: str | None = None,
               sequence_multiple: int | None = None, lora_backward: str = "explicit",
-              lora_separate_gemms: bool = True) -> dict:
+              lora_separate_gemms: bool = False) -> dict:
     """batch_size is per device: the global batch is batch_size * devices, over a (devices / fsdp, fsdp)
     ('data', 'fsdp') mesh of the first `devices` devices."""
     import jax
@@ -391,9 +391,9 @@ def main(argv=None) -> int:
                         "sequences padded once to a multiple of it; default: the config's auto, 8 with cuDNN)")
     parser.add_argument("--lora-backward", default="explicit", choices=("explicit", "autodiff"),
                         help="JAX steps: LoRA's backward pass (svla_jax/models/lora.py; autodiff is the baseline)")
-    parser.add_argument("--lora-separate-gemms", default="on", choices=("on", "off"),
+    parser.add_argument("--lora-separate-gemms", default="off", choices=("on", "off"),
                         help="JAX steps, explicit backward: keep the adapter's GEMMs apart from the base layer's "
-                        "(model.lora.separate_gemms; off lets XLA's dot merger join them, the 0e78e57 layout)")
+                        "(model.lora.separate_gemms; off, the default, lets XLA's dot merger join them)")
     parser.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one measurement in this process
     parser.add_argument("--timeout", type=int, default=400, help="seconds per measurement")
     args = parser.parse_args(argv)

@@ -59,7 +59,7 @@ def semanticvla() -> ml_collections.ConfigDict:
         remat_policy="nothing_saveable",  # jax.checkpoint_policies name, used when remat=True
         # backward: "explicit" (svla_jax/models/lora.py low_rank_update) or "autodiff" (same gradients);
         # separate_gemms: the adapters' GEMMs kept apart from the base layers' (explicit only; same values)
-        lora=dict(rank=64, alpha=128.0, targets=LORA_TARGETS, backward="explicit", separate_gemms=True),
+        lora=dict(rank=64, alpha=128.0, targets=LORA_TARGETS, backward="explicit", separate_gemms=False),
     ))
     # Sequence lengths of the text inputs (prompt for the LLM, instruction for the SigLIP text tower).
     config.prompt_len = 48

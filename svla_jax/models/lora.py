@@ -31,16 +31,17 @@ class LoRAConfig:
 
     backward: "explicit" (`low_rank_update`'s hand-written backward pass) or "autodiff" (JAX's
     transpose of the two einsums: the same gradients, kept as the baseline for benchmarks).
-    separate_gemms (explicit backward only): the adapter's GEMMs stay apart from the base layer's, which XLA
-    would otherwise merge by concatenating the frozen kernel with lora_a / lora_b at every step; see
-    `low_rank_update`.
+    separate_gemms (explicit backward only): keep the adapter's GEMMs apart from the base layer's, which XLA
+    otherwise merges by concatenating the frozen kernel with lora_a / lora_b at every step; see
+    `low_rank_update`. Off by default: on one H100 the full-size train step ran 1.9% slower with it
+    (269.9 against 264.9 ms, docs/BENCHMARKS.md, 2026-12-22), although it moves fewer bytes.
     """
 
     rank: int = 0
     alpha: float = 0.0
     targets: str = ""
     backward: str = "explicit"
-    separate_gemms: bool = True
+    separate_gemms: bool = False
 
     def __post_init__(self):
         if self.rank < 0:
@@ -158,7 +159,7 @@ def _low_rank_forward(x, lora_a, lora_b, scale, dtype):
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4, 5))
 def low_rank_update(x: jax.Array, lora_a: jax.Array, lora_b: jax.Array, scale: float, dtype: Any,
-                    separate_gemms: bool = True) -> jax.Array:
+                    separate_gemms: bool = False) -> jax.Array:
     """scale * x @ lora_a @ lora_b, computed in `dtype`. x: [..., in], lora_a: [in, r], lora_b: [r, out].
 
     `low_rank_product` with a hand-written backward pass. Autodiff's transpose of
@@ -175,7 +176,8 @@ def low_rank_update(x: jax.Array, lora_a: jax.Array, lora_b: jax.Array, scale: f
     barrier on x (forward) and on d_y (backward, the adapter's uses only) keeps them apart: the base GEMM's
     output is a buffer of its own, into which the second cuBLAS GEMM adds the adapter's [..., out] product
     (beta = 1). One more read of x and of d_y per layer, far fewer bytes per train step
-    (docs/BENCHMARKS.md, "Fewer bytes per train step"). The same values either way.
+    (docs/BENCHMARKS.md, "Fewer bytes per train step"). The same values either way. Timed, it was slower
+    (the full-size step on an H100: 269.9 ms against 264.9 ms merged), so it is off by default.
     """
     return _low_rank_fwd(x, lora_a, lora_b, scale, dtype, separate_gemms)[0]
 
