@@ -40,9 +40,11 @@ import dataclasses
 import json
 import os
 import pathlib
+import shutil
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 
 LORA_TARGETS = r"^(llm/layers_\d+|dino/blocks_\d+|siglip/blocks_\d+)/"  # = configs/common.py LORA_TARGETS
@@ -135,12 +137,14 @@ def start_reference_flops(step_kind: str, global_batch: int, tiny: bool, lora_ba
     as with cuDNN's (H100, 2026-12-22; the 2026-12-15 runs still had a count), and padding or remat would
     count work that is not the model's; the CPU lowering of the same step counts every dot (97.9 TFLOP at
     batch 16, ~50 s on 2 cores)."""
+    out_dir = tempfile.mkdtemp(prefix="svla_flops_")  # its one JSON is not needed: the count is on stdout
     command = [sys.executable, "-m", "bench.train_step", "--one", step_kind, "--flops-only", "--batch",
-               str(global_batch), "--sequence-multiple", "1", "--lora-backward", lora_backward,
-               "--out", os.path.join(os.environ.get("TMPDIR", "/tmp"), f"svla_flops_{os.getpid()}")]
+               str(global_batch), "--sequence-multiple", "1", "--lora-backward", lora_backward, "--out", out_dir]
     env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="")
-    return subprocess.Popen(command + (["--tiny"] if tiny else []), stdout=subprocess.PIPE,
+    proc = subprocess.Popen(command + (["--tiny"] if tiny else []), stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True, env=env)
+    proc.out_dir = out_dir  # removed by finish_reference_flops
+    return proc
 
 
 def finish_reference_flops(proc: subprocess.Popen, timeout: float = 600) -> float:
@@ -149,8 +153,11 @@ def finish_reference_flops(proc: subprocess.Popen, timeout: float = 600) -> floa
         output, _ = proc.communicate(timeout=timeout)
     except subprocess.TimeoutExpired:
         proc.kill()
+        proc.communicate()
         print(f"reference FLOP count timed out after {timeout} s: no MFU", file=sys.stderr)
         return 0.0
+    finally:
+        shutil.rmtree(getattr(proc, "out_dir", ""), ignore_errors=True)
     for line in reversed(output.splitlines()):
         if line.startswith("{"):
             return float(json.loads(line)["model_flops_per_step"])

@@ -1,4 +1,6 @@
 """bench/train_step.py on a multi-device mesh (fake CPU devices) and bench/train_scaling.py's arithmetic."""
+import os
+
 import pytest
 
 from bench import train_scaling, train_step
@@ -52,6 +54,7 @@ def test_accelerator_mfu_counts_flops_in_a_cpu_subprocess():
     whole policy at tiny size."""
     proc = train_step.start_reference_flops("jax", global_batch=2, tiny=True, lora_backward="explicit")
     counted = train_step.finish_reference_flops(proc, timeout=300)
+    assert not os.path.exists(proc.out_dir)  # the subprocess's --out folder is not left behind
     here = train_step.bench_jax("jax", batch_size=2, steps=1, tiny=True, remat=False, flops_only=True,
                                 sequence_multiple=1)["model_flops_per_step"]
     assert counted > 0 and counted == here, (counted, here)
