@@ -34,7 +34,7 @@ class LoRAConfig:
     separate_gemms (explicit backward only): keep the adapter's GEMMs apart from the base layer's, which XLA
     otherwise merges by concatenating the frozen kernel with lora_a / lora_b at every step; see
     `low_rank_update`. Off by default: on one H100 the full-size train step ran 1.9% slower with it
-    (269.9 against 264.9 ms, docs/BENCHMARKS.md, 2026-12-22), although it moves fewer bytes.
+    (270.0 against 264.9 ms pipelined, docs/BENCHMARKS.md, 2026-12-22), although it moves fewer bytes.
     """
 
     rank: int = 0
@@ -177,7 +177,7 @@ def low_rank_update(x: jax.Array, lora_a: jax.Array, lora_b: jax.Array, scale: f
     output is a buffer of its own, into which the second cuBLAS GEMM adds the adapter's [..., out] product
     (beta = 1). One more read of x and of d_y per layer, far fewer bytes per train step
     (docs/BENCHMARKS.md, "Fewer bytes per train step"). The same values either way. Timed, it was slower
-    (the full-size step on an H100: 269.9 ms against 264.9 ms merged), so it is off by default.
+    (the full-size step on an H100: 270.0 ms against 264.9 ms merged), so it is off by default.
     """
     return _low_rank_fwd(x, lora_a, lora_b, scale, dtype, separate_gemms)[0]
 
