@@ -46,7 +46,8 @@ SUBSTEP_MODES = ("split", "forward_step")
 # the scene's values (LIBERO: 100 iterations, ls_iterations 50, tolerance 1e-8). "fast" is the
 # cheapest iteration cap of the docs/SIM.md sweep whose 100-step scripted fidelity against robosuite
 # stayed within a fifth of the limits (5 mm eef, 1 cm objects) on task 0 of all four suites (worst:
-# LIBERO-10, 6.5 um eef / 0.95 mm objects; 5 iterations gave 2.1 mm on LIBERO-Object).
+# LIBERO-10, 6.5 um eef / 0.95 mm objects, 9.9 um / 1.65 mm in the 2026-12-22 rerun; 5 iterations gave
+# 2.1 mm on LIBERO-Object).
 # "safe" (20) matched the default to the printed digits wherever it was run (spatial, LIBERO-10, whose
 # scripted run needs up to 16 iterations).
 SOLVER_PRESETS = {
