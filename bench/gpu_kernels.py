@@ -5,7 +5,8 @@
     rm -rf /tmp/cudasite/{jax,jaxlib,numpy,scipy,ml_dtypes,opt_einsum}{,-*,.libs} /tmp/cudasite/bin
     JAX_PLATFORMS=cpu PYTHONPATH=/tmp/cudasite XLA_FLAGS=--xla_gpu_enable_triton_gemm=false \\
         python -m bench.gpu_kernels [--configs semanticvla] [--batch 1] [--pack-vectors yes|no|both] --out k.jsonl
-        python -m bench.gpu_kernels --program train-step [--lora-backward autodiff]   # bench.train_step's step
+        python -m bench.gpu_kernels --program train-step [--lora-backward autodiff] [--lora-separate-gemms on]
+        # (the last: bench.train_step's step)
 
 JAX compiles for an abstract H100 (`jax.experimental.topologies`, a GPU target description in place
 of a device: deviceless ahead-of-time compilation) the call that bench.latency times in its fastest
@@ -248,7 +249,8 @@ def forward_launches(name: str, batch_size: int, packed: bool, prompt_len: int =
                             projections="fused", instruction_cached=True, lora="merged")
 
 
-def train_step_launches(batch_size: int = 16, lora_backward: str = "explicit") -> dict:
+def train_step_launches(batch_size: int = 16, lora_backward: str = "explicit",
+                        lora_separate_gemms: bool = False) -> dict:
     """The same count for bench.train_step's full-size JAX step (jax_cudnn: LoRA r=64, cuDNN attention, one
     device), compiled for the abstract H100."""
     import jax
@@ -263,7 +265,7 @@ def train_step_launches(batch_size: int = 16, lora_backward: str = "explicit") -
     from train.step import batch_sharding, jit_train_step, make_train_step
 
     gpu = abstract_h100()
-    cfg = bench_train.model_config(False, False, "cudnn", None, lora_backward)
+    cfg = bench_train.model_config(False, False, "cudnn", None, lora_backward, lora_separate_gemms)
     opt = optim.make_optimizer(bench_train.train_config())
     schedule = optim.learning_rate_schedule(bench_train.train_config())
     mesh = sharding.make_mesh({"data": 1, "fsdp": 1}, list(gpu.mesh.devices.flat))
@@ -277,7 +279,8 @@ def train_step_launches(batch_size: int = 16, lora_backward: str = "explicit") -
     batch = jax.tree.map(lambda s: placed(s, batch_sharding(mesh)), batch)
     key = placed(jax.ShapeDtypeStruct((2,), jnp.uint32), jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
     return _compiled_record(step.lower(state, batch, key), program="train_step jax_cudnn", batch=batch_size,
-                            lora_rank=cfg.lora.rank, lora_backward=lora_backward)
+                            lora_rank=cfg.lora.rank, lora_backward=lora_backward,
+                            lora_separate_gemms=lora_separate_gemms)
 
 
 def main(argv=None):
@@ -290,12 +293,15 @@ def main(argv=None):
     parser.add_argument("--pack-vectors", default="yes", choices=["no", "yes", "both"])
     parser.add_argument("--lora-backward", default="explicit", choices=["explicit", "autodiff"],
                         help="train-step: model.lora.backward (bench.train_step's flag of that name)")
+    parser.add_argument("--lora-separate-gemms", default="off", choices=["on", "off"],
+                        help="train-step: model.lora.separate_gemms (bench.train_step's flag of that name)")
     parser.add_argument("--top", type=int, default=40, help="how many by-source rows each JSON line keeps")
     parser.add_argument("--out", default=None, help="append the JSON lines here too")
     args = parser.parse_args(argv)
     packings = {"no": (False,), "yes": (True,), "both": (False, True)}[args.pack_vectors]
     if args.program == "train-step":
-        records = [train_step_launches(lora_backward=args.lora_backward)]
+        records = [train_step_launches(lora_backward=args.lora_backward,
+                                       lora_separate_gemms=args.lora_separate_gemms == "on")]
     else:
         records = (forward_launches(name, args.batch, packed) for name in args.configs.split(",") for packed in packings)
     for record in records:

@@ -157,7 +157,7 @@ def finish_reference_flops(proc: subprocess.Popen, timeout: float = 600) -> floa
         print(f"reference FLOP count timed out after {timeout} s: no MFU", file=sys.stderr)
         return 0.0
     finally:
-        shutil.rmtree(getattr(proc, "out_dir", ""), ignore_errors=True)
+        shutil.rmtree(proc.out_dir, ignore_errors=True)
     for line in reversed(output.splitlines()):
         if line.startswith("{"):
             return float(json.loads(line)["model_flops_per_step"])
