@@ -205,11 +205,13 @@ case "$part" in
     # SIM_RENDER_CACHE: on,off (default) times the static background cache against full traces
     # SIM_NJMAX: constraint rows per world, comma list (default 1024), e.g. 1024,512
     # SIM_LS_ITERATIONS: line-search iteration caps, comma list (default: the scene's, 50), e.g. 50,10
+    # SIM_JACOBIAN: constraint Jacobian layouts, comma list (default: the scene's, auto = sparse), e.g. dense,auto
     # SIM_WORLDS / SIM_SOLVERS / SIM_TIMEOUT fit it to the device time left (the first pairs measure first)
     timeout "${SIM_TIMEOUT:-560}" python -m bench.sim_speed --scene-dir "$SCENE" --worlds "${SIM_WORLDS:-2048,512,64}" \
       --image-size 128 --steps 10 --substep split --solver "${SIM_SOLVERS:-default,fast}" --physics-only \
       --render-cache "${SIM_RENDER_CACHE:-on,off}" --constraints-per-world "${SIM_NJMAX:-1024}" \
       ${SIM_LS_ITERATIONS:+--ls-iterations "$SIM_LS_ITERATIONS"} \
+      ${SIM_JACOBIAN:+--jacobian "$SIM_JACOBIAN"} \
       ${SIM_PROFILE:+--profile /root/prof_sim} --out "$OUT/sim_speed.json" > "$OUT/sim_speed.log" 2>&1
     echo "sim_speed exit $?" >> "$OUT/status.txt"
     # SIM_PROFILE=1: a trace of the first measurement's rollout (python -m bench.profile_summary DIR --calls 1)

@@ -1,7 +1,7 @@
 """Command-line solver sweeps shared by bench/sim_fidelity.py and bench/sim_speed.py.
 
-`--solver` (Env's SOLVER_PRESETS) and `--iterations`, `--ls-iterations`, `--tolerance` (overriding the
-preset) each take a comma list; `solver_grid(args)` gives Env keyword arguments for every combination.
+`--solver` (Env's SOLVER_PRESETS) and `--iterations`, `--ls-iterations`, `--tolerance`, `--jacobian`
+(overriding the preset) each take a comma list; `solver_grid(args)` gives Env keyword arguments for every combination.
 """
 from __future__ import annotations
 
@@ -21,14 +21,19 @@ def add_solver_args(parser: argparse.ArgumentParser) -> None:
                         help="solver iteration cap(s), comma list (default: the preset's / scene's)")
     parser.add_argument("--ls-iterations", type=comma_list(int), default=None, help="line-search iteration cap(s)")
     parser.add_argument("--tolerance", type=comma_list(float), default=None, help="solver tolerance(s)")
+    parser.add_argument("--jacobian", type=comma_list(str), default=None,
+                        help="constraint Jacobian layout(s): auto, dense, sparse (svla_jax.sim.env.JACOBIAN_LAYOUTS)")
 
 
 def solver_grid(parser: argparse.ArgumentParser, args) -> list[dict]:
-    """Env solver kwargs for every (preset, iterations, ls_iterations, tolerance) combination."""
-    from svla_jax.sim.env import SOLVER_PRESETS
+    """Env solver kwargs for every (preset, iterations, ls_iterations, tolerance, jacobian) combination."""
+    from svla_jax.sim.env import JACOBIAN_LAYOUTS, SOLVER_PRESETS
 
     if not set(args.solver) <= set(SOLVER_PRESETS):
         parser.error(f"--solver: each of {','.join(args.solver)!r} must be one of {tuple(SOLVER_PRESETS)}")
-    lists = [args.iterations or [None], args.ls_iterations or [None], args.tolerance or [None]]
-    return [{"solver": preset, "solver_iterations": it, "ls_iterations": ls, "tolerance": tol}
-            for preset in args.solver for it, ls, tol in itertools.product(*lists)]
+    jacobians = getattr(args, "jacobian", None) or [None]
+    if not set(jacobians) <= set(JACOBIAN_LAYOUTS) | {None}:
+        parser.error(f"--jacobian: each of {','.join(jacobians)!r} must be one of {tuple(JACOBIAN_LAYOUTS)}")
+    lists = [args.iterations or [None], args.ls_iterations or [None], args.tolerance or [None], jacobians]
+    return [{"solver": preset, "solver_iterations": it, "ls_iterations": ls, "tolerance": tol, "jacobian": jac}
+            for preset in args.solver for it, ls, tol, jac in itertools.product(*lists)]

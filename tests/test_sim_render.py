@@ -1,5 +1,6 @@
 """Camera images from MJX-warp's batch renderer (on warp's CPU device here) against LIBERO's robosuite images."""
 import os
+import weakref
 
 import jax
 import jax.numpy as jnp
@@ -132,6 +133,24 @@ def test_single_world_env_renders_an_unbatched_state(env, reset):
     # the batch reset jitted (op by op its compiles take ~8 s), rendered op by op as above
     batched = np.asarray(env.render(reset(jnp.zeros(2, jnp.int32))))
     np.testing.assert_array_equal(image, batched[0])
+
+
+def test_dropped_envs_are_freed_before_the_next_env_or_renderer_is_built():
+    """A dropped env lives on in reference cycles; on a GPU, the collector freeing its textures during warp's
+    graph capture of the next env aborts that capture (env.release_dropped_envs), so Env() and the first render
+    collect first. Both ways a loop drops an env: rebinding the name, and leaving the function that held it."""
+    first = make_env("spatial", 0, image_size=SIZE, num_worlds=1)
+    first.render(first.reset(0))
+    first_renderer = weakref.ref(first.renderer())
+    second = make_env("spatial", 0, image_size=SIZE, num_worlds=1)  # `env = make_env(...)`: `first` still bound
+    del first
+    assert first_renderer() is not None, "no reference cycle any more: release_dropped_envs may be unneeded"
+    second.render(second.reset(0))  # the renderer build collects
+    assert first_renderer() is None
+    second_renderer = weakref.ref(second.renderer())
+    del second
+    make_env("spatial", 0, image_size=SIZE, num_worlds=1)  # Env() collects
+    assert second_renderer() is None
 
 
 def test_static_background_cache_gives_the_full_trace(env, reset, render, full_trace):

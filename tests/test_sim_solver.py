@@ -53,3 +53,27 @@ def test_fast_preset_matches_robosuite(fast_env):
     assert report["success_ours"] == report["success_robosuite"]
     assert 1 <= report["solver_niter_max"] <= SOLVER_PRESETS["fast"]["iterations"]
     assert np.isfinite(report["max_eef_error_m"])
+
+
+def test_dense_jacobian_gives_the_sparse_physics(fast_env):
+    """LIBERO scenes run MJX-warp's sparse layout ("auto" above 32 dofs); jacobian="dense" swaps in other
+    solver kernels for the same physics: a 3-step rollout agrees with the sparse one to rounding."""
+    import jax
+    import jax.numpy as jnp
+
+    dense = Env(fast_env.scene, solver="fast", jacobian="dense")
+    assert fast_env.solver["sparse"] and fast_env.solver["jacobian"] == "AUTO"
+    assert not dense.solver["sparse"] and dense.solver["jacobian"] == "DENSE"
+    assert "jacobian" in dense.solver["overridden"]
+    assert fast_env.scene.mj_model.opt.jacobian == 2  # mjJAC_AUTO: the cached scene keeps its own
+    actions = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (3, 7)), jnp.float32)
+    finals = []
+    for env in (fast_env, dense):
+        rollout = jax.jit(lambda s, a, env=env: jax.lax.scan(lambda st, x: (env.step(st, x), st.data.qpos), s, a))
+        final, _ = rollout(env.reset(0), actions)
+        finals.append(np.asarray(final.data.qpos))
+    moved = np.abs(finals[0] - np.asarray(fast_env.reset(0).data.qpos)).max()
+    assert moved > 1e-3  # the arm moved, so the comparison means something
+    np.testing.assert_allclose(finals[1], finals[0], atol=1e-6)
+    with pytest.raises(ValueError, match=r"jacobian must be one of \('dense', 'sparse', 'auto'\), got 'csr'"):
+        solver_model(fast_env.scene.mj_model, jacobian="csr")

@@ -18,16 +18,24 @@ used when the split bridge is unavailable for the installed mujoco.
 
 Solver: by default the scene's own `mj_model.opt` (LIBERO: Newton, elliptic cones, 100 iterations,
 ls_iterations 50, tolerance 1e-8). `Env(..., solver="fast")` or `"safe"` (SOLVER_PRESETS) or the keyword
-overrides `solver_iterations`, `ls_iterations`, `tolerance` apply to a copy of the MjModel before
-`mjx.put_model`; the values in use are in `env.solver`. docs/SIM.md has the fidelity sweep behind
+overrides `solver_iterations`, `ls_iterations`, `tolerance`, `jacobian` apply to a copy of the MjModel
+before `mjx.put_model`; the values in use are in `env.solver`. docs/SIM.md has the fidelity sweep behind
 the preset.
 
 Images: `render(states)` through render.CameraRenderer, whose static background cache for
 world-fixed cameras (`render_cache=True`, the default) gives the same images as a full trace, faster.
+
+Several envs in one process (eval.main's tasks, bench.sim_speed's settings): a dropped env lives on in
+reference cycles until Python's cyclic collector runs, and on a GPU that may be while warp captures the
+next env's CUDA graph, where freeing the old renderer's textures is an illegal operation that aborts the
+capture (seen on an H100: "Warp CUDA error 900: operation not permitted when stream is capturing", then
+error 901 and a crash). So `Env()` and the first render collect garbage first (`release_dropped_envs`),
+which covers both `env = make_env(...)` in a loop and one env per function call.
 """
 from __future__ import annotations
 
 import copy
+import gc
 import warnings
 from typing import NamedTuple
 
@@ -65,11 +73,19 @@ BUFFER_OVERFLOW_BITS = {
 }
 
 
+# opt.jacobian: MuJoCo's layout of the constraint Jacobian. "auto" (the scenes' own) is sparse above 32
+# dofs in MJX-warp, i.e. for every LIBERO scene (37-57 dofs); the same physics either way, but not the
+# same GPU kernels.
+JACOBIAN_LAYOUTS = {"dense": mujoco.mjtJacobian.mjJAC_DENSE, "sparse": mujoco.mjtJacobian.mjJAC_SPARSE,
+                    "auto": mujoco.mjtJacobian.mjJAC_AUTO}
+
+
 def solver_model(mj_model, solver: str = "default", *, solver_iterations: int | None = None,
-                 ls_iterations: int | None = None, tolerance: float | None = None):
+                 ls_iterations: int | None = None, tolerance: float | None = None, jacobian: str | None = None):
     """(model, settings): `mj_model`, or a copy of it with the preset / overrides applied to its opt.
 
     Explicit keyword values win over the preset's; None keeps the preset's or the scene's value.
+    jacobian: a key of JACOBIAN_LAYOUTS.
     `settings` holds the values in use plus the preset's name. The given model is never modified.
     """
     if solver not in SOLVER_PRESETS:
@@ -84,6 +100,10 @@ def solver_model(mj_model, solver: str = "default", *, solver_iterations: int | 
             raise ValueError(f"{key} must be a positive integer, got {wanted[key]!r}")
     if "tolerance" in wanted and not float(wanted["tolerance"]) >= 0.0:
         raise ValueError(f"tolerance must be >= 0, got {wanted['tolerance']!r}")
+    if jacobian is not None:
+        if jacobian not in JACOBIAN_LAYOUTS:
+            raise ValueError(f"jacobian must be one of {tuple(JACOBIAN_LAYOUTS)}, got {jacobian!r}")
+        wanted["jacobian"] = int(JACOBIAN_LAYOUTS[jacobian])
     changed = {k: v for k, v in wanted.items() if getattr(mj_model.opt, k) != v}
     if changed:
         mj_model = copy.copy(mj_model)  # the scene's model (cached by load_scene's caller) stays as it is
@@ -93,6 +113,7 @@ def solver_model(mj_model, solver: str = "default", *, solver_iterations: int | 
     settings = {"preset": solver, "iterations": int(opt.iterations), "ls_iterations": int(opt.ls_iterations),
                 "tolerance": float(opt.tolerance), "solver": mujoco.mjtSolver(opt.solver).name[len("mjSOL_"):],
                 "cone": mujoco.mjtCone(opt.cone).name[len("mjCONE_"):],
+                "jacobian": mujoco.mjtJacobian(opt.jacobian).name[len("mjJAC_"):],
                 "overridden": sorted(changed)}
     return mj_model, settings
 
@@ -118,6 +139,13 @@ def _axis_angle_from_wxyz(quat: jnp.ndarray) -> jnp.ndarray:
     return jnp.where(den > 1e-7, quat[1:] * 2.0 * jnp.arccos(w) / jnp.where(den > 1e-7, den, 1.0), 0.0)
 
 
+def release_dropped_envs() -> None:
+    """Frees dropped envs (and their warp textures and buffers) now, outside any CUDA graph capture.
+
+    ~0.3 s with torch and jax loaded; called once per Env and once per renderer build, never per step."""
+    gc.collect()
+
+
 class Env:
     """See module docstring. Build with `svla_jax.sim.make_env`."""
 
@@ -125,8 +153,9 @@ class Env:
                  constraints_per_world: int = 1024, image_size: int = 256,
                  cameras: tuple = ("agentview", "robot0_eye_in_hand"), protocol_flip: bool = True,
                  substep: str = "split", solver: str = "default", solver_iterations: int | None = None,
-                 ls_iterations: int | None = None, tolerance: float | None = None,
+                 ls_iterations: int | None = None, tolerance: float | None = None, jacobian: str | None = None,
                  render_cache: bool = True):
+        release_dropped_envs()
         self.scene = scene
         self.render_cache = bool(render_cache)  # render.CameraRenderer's cache_static
         self.image_size, self.cameras, self.protocol_flip = int(image_size), tuple(cameras), bool(protocol_flip)
@@ -135,8 +164,11 @@ class Env:
         self.num_worlds = int(num_worlds)
         # the scene's MjModel, or a copy with the solver preset / overrides (see solver_model)
         self.mj_model, self.solver = solver_model(scene.mj_model, solver, solver_iterations=solver_iterations,
-                                                  ls_iterations=ls_iterations, tolerance=tolerance)
+                                                  ls_iterations=ls_iterations, tolerance=tolerance,
+                                                  jacobian=jacobian)
         self.mx = mjx.put_model(self.mj_model, impl="warp")
+        # MJX-warp's own reading of "auto" (sparse above 32 dofs; C MuJoCo's threshold is 60)
+        self.solver["sparse"] = bool(self.mx._impl.is_sparse)
         self.substeps = int(self.meta["substeps"])
         self.robot = controller.indices_from_meta(self.meta, scene.mj_model)
         self.osc_params = osc.params_from_meta(self.meta["osc"])
@@ -259,6 +291,8 @@ class Env:
             from svla_jax.sim.render import CameraRenderer
 
             jax.block_until_ready(pending)  # a no-op on tracers (render under jit)
+            # `env = make_env(...)` again: the old env was still referenced while this one was built
+            release_dropped_envs()
             self._renderer = CameraRenderer(self.mj_model, self.mx, self.num_worlds, self.image_size,
                                             self.cameras, self.protocol_flip, cache_static=self.render_cache)
         return self._renderer
