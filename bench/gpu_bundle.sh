@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Pack what the GPU machine's sim benchmark needs into three transfers (.whl/b1..b3, ~48 MB each),
+# Pack what the GPU machine's sim benchmark needs into three transfers (.whl/b1..b3, <= 48 MB each),
 # instead of the four that ../shared/gpu/wheels.sh's folders and the scene's parts take:
 #   bash bench/gpu_bundle.sh [SCENE_DIR]   (default ~/.cache/svla_jax/sim/spatial/00; ~6 min on 2 cores)
 # The wheels are unpacked here and re-compressed as one xz tar (zip's deflate leaves warp.so at 115 MB;
@@ -7,6 +7,10 @@
 # warp only loads warp-clang.so when present). Send each folder with one call, back to back:
 #   carry [".whl/bN"]: mkdir -p /root/whl && cp .whl/bN/* /root/whl/
 # then bash bench/gpu_install.sh (it unpacks into /tmp/site and /root/scene/00).
+# With .warp_cache/warp_cache.tar.xz present (Warp's compiled CUDA kernels, brought back by
+# `SIM_SAVE_WARP_CACHE=1 bash bench/gpu_run.sh sim`: cat its warp_cache.tar.xz* there), it travels too,
+# in a fourth folder if need be, and gpu_install.sh restores it to ~/.cache/warp: the first call then
+# loads the kernels instead of compiling them for ~280-380 s (warp-lang's version must be the same).
 set -euo pipefail
 scene=${1:-$HOME/.cache/svla_jax/sim/spatial/00}
 [ -f "$scene/model.mjb" ] || { echo "no $scene/model.mjb: build the scene cache first (python -m svla_jax.sim.build_cache)" >&2; exit 2; }
@@ -20,8 +24,13 @@ rm -rf "$work/site/warp/bin/warp-clang.so" "$work/site/warp/examples"
 tar cf - -C "$work/site" . | xz -9 -T0 > "$work/bundle/site.tar.xz"
 cp "$scene/meta.json" "$scene/init_states.npy" "$work/bundle/scene/"
 xz -T0 -c "$scene/model.mjb" > "$work/bundle/scene/model.mjb.xz"
+[ -f .warp_cache/warp_cache.tar.xz ] && cp .warp_cache/warp_cache.tar.xz "$work/bundle/"
 tar cf "$work/bundle.tar" -C "$work/bundle" .
-rm -rf .whl && mkdir -p .whl/b1 .whl/b2 .whl/b3
-split -n 3 -a 2 "$work/bundle.tar" "$work/bundle.part."
-mv "$work/bundle.part.aa" .whl/b1/ && mv "$work/bundle.part.ab" .whl/b2/ && mv "$work/bundle.part.ac" .whl/b3/
+# parts of <= 48 MB (a call carries 64 MiB, beside the checkout and .gpu_site), as few as that allows
+parts=$(( ($(stat -c %s "$work/bundle.tar") + 47999999) / 48000000 ))
+[ "$parts" -ge 3 ] || parts=3
+rm -rf .whl
+split -n "$parts" -a 2 "$work/bundle.tar" "$work/bundle.part."
+n=0
+for part in "$work"/bundle.part.*; do n=$((n + 1)); mkdir -p ".whl/b$n" && mv "$part" ".whl/b$n/"; done
 du -sh .whl/b*

@@ -10,6 +10,11 @@ if ls /root/whl/bundle.part.* >/dev/null 2>&1; then
   mkdir -p /root/bundle /tmp/site /root/scene/00
   cat /root/whl/bundle.part.* | tar x -C /root/bundle && rm /root/whl/bundle.part.*
   tar xJf /root/bundle/site.tar.xz -C /tmp/site && cp /root/bundle/scene/* /root/scene/00/
+  # Warp's compiled kernels from an earlier machine (bench/gpu_bundle.sh), where the bundle has them
+  if [ -f /root/bundle/warp_cache.tar.xz ]; then
+    cache=${WARP_CACHE_PATH:-$HOME/.cache/warp}
+    mkdir -p "$cache" && tar xJf /root/bundle/warp_cache.tar.xz -C "$cache"
+  fi
   exit 0
 fi
 # the scene cache entry, sent in parts beside the wheels (bench/gpu_run.sh reads /root/scene/00)

@@ -15,7 +15,8 @@
 #   mkdir -p .gpu_site && cp -r .venv/lib/python3.11/site-packages/{ml_collections,absl} .gpu_site/
 #   for the sim part also the MuJoCo wheels and a scene: `bash bench/gpu_bundle.sh` packs both into
 #   .whl/b1..b3, three transfers (one call each, carry [".whl/bN"]: `mkdir -p /root/whl && cp .whl/bN/*
-#   /root/whl/`; .gpu_site beside b3, then `bash bench/gpu_install.sh && ...` as below). Or, in four
+#   /root/whl/`; .gpu_site beside the last, then `bash bench/gpu_install.sh && ...` as below; a fourth
+#   where Warp's kernel cache travels too: SIM_SAVE_WARP_CACHE below). Or, in four
 #   transfers, the wheels (../shared/gpu/wheels.sh; mujoco.mjx imports trimesh, which the machine
 #   lacks) and a scene cache entry:
 #     ../shared/gpu/wheels.sh mujoco==3.17.0 mujoco-mjx==3.17.0 warp-lang==1.18.0 trimesh==5.2.4
@@ -36,11 +37,25 @@ export PYTHONPATH="$PWD:$PWD/.gpu_site:/tmp/site:${PYTHONPATH:-}"
 export HF_HUB_OFFLINE=1 TF_CPP_MIN_LOG_LEVEL=2 XLA_PYTHON_CLIENT_MEM_FRACTION=0.9
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.csv" 2>&1
 part=${1:-latency}
-# a profiler trace's own folders nest too deep to come back from the machine: one flat copy of its XPlane
-# (xz-compressed: a file comes back only under 16 MiB; bench.profile_summary reads .xplane.pb.xz)
+# pack_out SRC DEST: SRC's bytes xz-compressed (preset 9) into DEST, or into DEST.part.00, .01, ... of
+# 15 MiB each where it comes to more (a file comes back from $OUT only under 16 MiB; cat the parts)
+pack_out() {
+  python3 -c '
+import lzma, sys
+packed, part = lzma.compress(open(sys.argv[1], "rb").read(), preset=9), 15 << 20
+if len(packed) <= part:
+    open(sys.argv[2], "wb").write(packed)
+else:
+    for i in range(0, len(packed), part):
+        open(f"{sys.argv[2]}.part.{i // part:02d}", "wb").write(packed[i:i + part])
+' "$1" "$2"
+}
+# a profiler trace's own folders nest too deep to come back from the machine: one flat copy of its XPlane,
+# xz-compressed (bench.profile_summary reads .xplane.pb.xz; the 2048-world sim trace, 75 MB, packs to
+# 16.8 MB at xz's preset 6, which stayed behind, and to 8.1 MB at 9)
 flat_trace() {
   f=$(find "$1" -name '*.xplane.pb' 2>/dev/null | head -n 1)
-  [ -n "$f" ] && python3 -c 'import lzma, sys; open(sys.argv[2], "wb").write(lzma.compress(open(sys.argv[1], "rb").read(), preset=6))' "$f" "$2.xz"
+  [ -n "$f" ] && pack_out "$f" "$2.xz"
 }
 # the first of the given --xla_gpu_command_buffer_update_mode values that this jaxlib's flag parser accepts
 # (an unknown value aborts XLA at start-up; the parse is the same on the CPU backend, so no GPU is needed)
@@ -216,6 +231,14 @@ case "$part" in
     echo "sim_speed exit $?" >> "$OUT/status.txt"
     # SIM_PROFILE=1: a trace of the first measurement's rollout (python -m bench.profile_summary DIR --calls 1)
     [ -n "${SIM_PROFILE:-}" ] && flat_trace /root/prof_sim "$OUT/sim.xplane.pb"
+    # SIM_SAVE_WARP_CACHE=1: Warp's compiled kernels (~280-380 s of compiling on a fresh machine) come back as
+    # warp_cache.tar.xz (or its .part.NN); `cat` them into .warp_cache/warp_cache.tar.xz here and
+    # bench/gpu_bundle.sh sends them along, so gpu_install.sh restores them and the next machine skips it
+    if [ -n "${SIM_SAVE_WARP_CACHE:-}" ]; then
+      cache=${WARP_CACHE_PATH:-$HOME/.cache/warp}
+      tar cf /root/warp_cache.tar -C "$cache" . && pack_out /root/warp_cache.tar "$OUT/warp_cache.tar.xz"
+      echo "warp cache: $(du -sh "$cache" | cut -f1) as $(du -ch "$OUT"/warp_cache.tar.xz* | tail -1 | cut -f1) packed" >> "$OUT/status.txt"
+    fi
     ;;
   *) echo "usage: bash bench/gpu_run.sh {latency|latency-probe|train|sim-warm|sim}" >&2; exit 2 ;;
 esac
