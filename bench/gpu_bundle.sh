@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Pack what the GPU machine's sim benchmark needs into three transfers (.whl/b1..b3, <= 48 MB each),
+# Pack what the GPU machine's sim benchmark needs into three transfers (.whl/b1..b3, <= 48 MB each; more if larger),
 # instead of the four that ../shared/gpu/wheels.sh's folders and the scene's parts take:
 #   bash bench/gpu_bundle.sh [SCENE_DIR]   (default ~/.cache/svla_jax/sim/spatial/00; ~6 min on 2 cores)
 # The wheels are unpacked here and re-compressed as one xz tar (zip's deflate leaves warp.so at 115 MB;
@@ -28,7 +28,6 @@ xz -T0 -c "$scene/model.mjb" > "$work/bundle/scene/model.mjb.xz"
 tar cf "$work/bundle.tar" -C "$work/bundle" .
 # parts of <= 48 MB (a call carries 64 MiB, beside the checkout and .gpu_site), as few as that allows
 parts=$(( ($(stat -c %s "$work/bundle.tar") + 47999999) / 48000000 ))
-[ "$parts" -ge 3 ] || parts=3
 rm -rf .whl
 split -n "$parts" -a 2 "$work/bundle.tar" "$work/bundle.part."
 n=0

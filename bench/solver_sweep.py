@@ -31,7 +31,7 @@ def solver_grid(parser: argparse.ArgumentParser, args) -> list[dict]:
 
     if not set(args.solver) <= set(SOLVER_PRESETS):
         parser.error(f"--solver: each of {','.join(args.solver)!r} must be one of {tuple(SOLVER_PRESETS)}")
-    jacobians = getattr(args, "jacobian", None) or [None]
+    jacobians = args.jacobian or [None]
     if not set(jacobians) <= set(JACOBIAN_LAYOUTS) | {None}:
         parser.error(f"--jacobian: each of {','.join(jacobians)!r} must be one of {tuple(JACOBIAN_LAYOUTS)}")
     lists = [args.iterations or [None], args.ls_iterations or [None], args.tolerance or [None], jacobians]
