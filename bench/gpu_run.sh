@@ -10,6 +10,9 @@
 #   bash bench/gpu_run.sh int8-gemm  # issue 7 weight-only int8 GEMMs at the LLM's batch-1 shapes (bench/int8_matmul.py)
 #   bash bench/gpu_run.sh train   # issue 5 train step: JAX full pipeline and LLM alone, each with its PEFT reference
 #   bash bench/gpu_run.sh sim     # issue 6 MJX env-steps/s at 64/512/2048 worlds, default vs fast solver
+#   bash bench/gpu_run.sh eval    # closed-loop `python -m eval.main` on the bundle's scene (LIBERO-Spatial task 0),
+#                                 # 50 trials at the protocol's 256 px and step limit, per solver preset; the
+#                                 # checkpoint travels in carry (EVAL_CHECKPOINT, default runs/demo/run: `make demo`)
 #
 # Prepare on the development machine first (all git-ignored; name them in the call's `carry`):
 #   mkdir -p .gpu_site && cp -r .venv/lib/python3.11/site-packages/{ml_collections,absl} .gpu_site/
@@ -236,11 +239,28 @@ case "$part" in
     # bench/gpu_bundle.sh sends them along, so gpu_install.sh restores them and the next machine skips it
     if [ -n "${SIM_SAVE_WARP_CACHE:-}" ]; then
       cache=${WARP_CACHE_PATH:-$HOME/.cache/warp}
-      tar cf /root/warp_cache.tar -C "$cache" . && pack_out /root/warp_cache.tar "$OUT/warp_cache.tar.xz"
+      # xz -T0 -6: pack_out's single-threaded preset 9 would spend minutes of device time on ~100s of MB
+      tar cf - -C "$cache" . | xz -T0 -6 | split -b 15M -d - "$OUT/warp_cache.tar.xz.part."
       echo "warp cache: $(du -sh "$cache" | cut -f1) as $(du -ch "$OUT"/warp_cache.tar.xz* | tail -1 | cut -f1) packed" >> "$OUT/status.txt"
     fi
     ;;
-  *) echo "usage: bash bench/gpu_run.sh {latency|latency-probe|train|sim-warm|sim}" >&2; exit 2 ;;
+  eval)
+    export MUJOCO_GL=egl
+    # eval.main reads <sim-cache>/<suite>/<task>/: the bundle's one entry (gpu_install.sh) under that layout
+    mkdir -p /root/simcache/spatial && ln -sfn /root/scene/00 /root/simcache/spatial/00
+    # EVAL_SOLVERS: eval.main --solver presets, space list; EVAL_TRIALS (<= 50 packaged initial states);
+    # EVAL_ARGS: more eval.main flags (e.g. --max-steps 60)
+    for solver in ${EVAL_SOLVERS:-default fast}; do
+      timeout "${EVAL_TIMEOUT:-240}" python -m eval.main --checkpoint "${EVAL_CHECKPOINT:-runs/demo/run}" \
+        --suite spatial --tasks 0 --trials "${EVAL_TRIALS:-50}" --sim-cache /root/simcache --solver "$solver" \
+        --no-progress --out "/root/eval/$solver" ${EVAL_ARGS:-} > "$OUT/eval_$solver.log" 2>&1
+      echo "eval $solver exit $?" >> "$OUT/status.txt"
+      cat "/root/eval/$solver/results.jsonl" >> "$OUT/eval_results.jsonl" 2>/dev/null
+    done
+    # the pictures and summaries of every run as one file (the call returns at most 8)
+    tar cf "$OUT/eval.tar" -C /root/eval . 2>/dev/null
+    ;;
+  *) echo "usage: bash bench/gpu_run.sh {latency|latency-probe|train|sim-warm|sim|eval}" >&2; exit 2 ;;
 esac
 tail -n 5 "$OUT"/*.log
 cat "$OUT/status.txt"

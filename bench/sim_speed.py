@@ -40,6 +40,7 @@ import argparse
 import json
 import os
 import pathlib
+import sys
 import time
 
 from bench.solver_sweep import add_solver_args, comma_list, solver_grid
@@ -94,6 +95,9 @@ def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, s
             "peak_contacts_per_world": float(contacts.max()) / num_worlds, "contact_buffer_per_world":
             env.contacts_per_world, "peak_constraints_per_world": int(constraints.max()),
             "constraint_buffer_per_world": env.constraints_per_world,
+            # worlds whose constraint or contact buffer overflowed at any substep (MJX-warp latches it; the
+            # peaks above are sampled at the last substep of each control step only)
+            "buffer_overflow_worlds": int(jnp.sum(env.buffer_overflow(final))),
             "image_checksum_finite": bool(jnp.all(jnp.isfinite(checksums))),
             "qpos_finite": bool(jnp.all(jnp.isfinite(final.data.qpos)))}
 
@@ -112,7 +116,8 @@ def main() -> None:
     p.add_argument("--render-cache", default="on", help="on, off, or on,off: render.CameraRenderer's cache_static")
     p.add_argument("--constraints-per-world", type=comma_list(int), default=[1024],
                    help="Env's constraint-row buffer per world (MJX-warp's njmax), comma list; rows past it "
-                        "are dropped, so compare peak_constraints_per_world with it")
+                        "are dropped: buffer_overflow_worlds counts the worlds that lost some (the peak_constraints_per_world "
+                        "sample, taken at the last substep of each control step, can miss them)")
     add_solver_args(p)
     p.add_argument("--profile", help="a jax.profiler trace of the first measurement's rollout under DIR")
     p.add_argument("--out", default="sim_speed.json")
@@ -148,6 +153,9 @@ def main() -> None:
         results.append(r)
         pathlib.Path(args.out).write_text(json.dumps({"task": scene.meta["task_name"], "results": results}, indent=1))
         print(json.dumps(r), flush=True)
+        if r.get("buffer_overflow_worlds"):  # that rollout's physics dropped rows or contacts: not a valid figure
+            print(f"warning: {r['buffer_overflow_worlds']} of {num_worlds} worlds overflowed their constraint or "
+                  f"contact buffer ({solver}); raise --constraints-per-world", file=sys.stderr, flush=True)
 
 
 if __name__ == "__main__":

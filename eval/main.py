@@ -51,6 +51,10 @@ def parse(argv: list[str]):
                         "task row lists buffer_overflow_trials)")
     p.add_argument("--constraints-per-world", type=int,
                    help="the simulator's constraint-row buffer per world (likewise)")
+    p.add_argument("--solver", default="default",
+                   help="MJX solver preset (svla_jax.sim.env.SOLVER_PRESETS): default (the scene's: 100 Newton "
+                        "iterations), fast (10) or safe (20); both kept the 100-step fidelity against robosuite "
+                        "within a fifth of the issue's limits on all four suites (docs/SIM.md)")
     p.add_argument("--sim-cache", help="scene cache directory (default $SVLA_SIM_CACHE or ~/.cache/svla_jax/sim)")
     p.add_argument("--out", help="output directory (default <checkpoint>/eval)")
     p.add_argument("--weights", choices=("inference", "int8", "trained"), default="inference",
@@ -68,12 +72,12 @@ def _suites(name: str) -> list[str]:
     return list(SUITES) if name == "all" else [suite_key(name)]
 
 
-def _task_ids(suite: str, spec: str) -> list[int]:
+def _task_ids(suite: str, spec: str, cache_dir=None) -> list[int]:
     from svla_jax.sim.tasks import get_task, list_tasks
 
-    if spec == "all":
-        return list(range(len(list_tasks(suite))))
-    return [get_task(suite, item.strip()).task_id for item in spec.split(",") if item.strip()]
+    if spec == "all":  # LIBERO's ten, or without LIBERO the cached ones (svla_jax.sim.tasks)
+        return [get_task(suite, name, cache_dir).task_id for name in list_tasks(suite, cache_dir)]
+    return [get_task(suite, item.strip(), cache_dir).task_id for item in spec.split(",") if item.strip()]
 
 
 class _QueryBar:
@@ -104,7 +108,8 @@ def _options(args):
     return EvalOptions(max_steps=args.max_steps, wait_steps=args.wait_steps, exec_steps=args.exec_steps,
                        image_size=args.image_size, center_crop=args.center_crop, unnorm_key=args.unnorm_key,
                        video_trials=args.video_trials, sim_cache=args.sim_cache,
-                       contacts_per_world=args.contacts_per_world, constraints_per_world=args.constraints_per_world)
+                       contacts_per_world=args.contacts_per_world, constraints_per_world=args.constraints_per_world,
+                       solver=args.solver)
 
 
 def _worker_slice(spec: str, trials: int) -> range:
@@ -137,7 +142,11 @@ def main(argv: list[str] | None = None) -> int:
     from eval.workers import device_count, merge_task, run_workers, split_trials
 
     try:
-        plan = [(suite, task) for suite in _suites(args.suite) for task in _task_ids(suite, args.tasks)]
+        plan = [(suite, task) for suite in _suites(args.suite) for task in _task_ids(suite, args.tasks, args.sim_cache)]
+        from svla_jax.sim.env import SOLVER_PRESETS
+
+        if args.solver not in SOLVER_PRESETS:
+            raise ValueError(f"--solver must be one of {', '.join(SOLVER_PRESETS)}, got {args.solver!r}")
         if args.trials < 1:
             raise ValueError(f"--trials must be >= 1, got {args.trials}")
         for flag in ("contacts_per_world", "constraints_per_world"):

@@ -30,6 +30,7 @@ class EvalOptions:
     sim_cache: str | None = None
     contacts_per_world: int | None = None  # the simulator's buffers; None: svla_jax.sim.Env's defaults
     constraints_per_world: int | None = None
+    solver: str = "default"  # svla_jax.sim.env.SOLVER_PRESETS
 
 
 def evaluate_task(policy, suite: str, task_id: int, trial_ids: Sequence[int], options: EvalOptions,
@@ -53,7 +54,7 @@ def evaluate_task(policy, suite: str, task_id: int, trial_ids: Sequence[int], op
     buffers = {name: getattr(options, name) for name in ("contacts_per_world", "constraints_per_world")
                if getattr(options, name) is not None}
     env = make_env(suite, task_id, image_size=options.image_size, cache_dir=options.sim_cache,
-                   num_worlds=len(trial_ids), cameras=cameras, **buffers)
+                   num_worlds=len(trial_ids), cameras=cameras, solver=options.solver, **buffers)
     if trial_ids.max() >= env.num_init_states:
         raise ValueError(f"--trials {trial_ids.max() + 1} exceeds the {env.num_init_states} packaged initial states "
                          f"of {suite}/{task_id}; use at most {env.num_init_states}")
@@ -104,7 +105,7 @@ def evaluate_task(policy, suite: str, task_id: int, trial_ids: Sequence[int], op
            "buffer_overflow_trials": trial_ids[overflow].tolist(), "max_steps": protocol.max_steps,
            "exec_steps": protocol.exec_steps, "wait_steps": protocol.wait_steps, "image_size": options.image_size,
            "center_crop": center_crop, "statistics": stats_name, "env_steps": int(env_steps), "seconds": seconds,
-           "compile_seconds": compile_s, "env_steps_per_s": env_steps / seconds,
+           "compile_seconds": compile_s, "env_steps_per_s": env_steps / seconds, "solver": env.solver,
            "devices": [str(jax.devices()[0])]}
     arrays = {"final_frames": np.asarray(result.final_frames), "success": success, "video": np.asarray(result.video)}
     return row, arrays

@@ -41,3 +41,38 @@ def test_cached_scene_matches_libero_files():
     assert {m.camera(i).name for i in scene.meta["camera_ids"].values()} == {"agentview", "robot0_eye_in_hand"}
     assert scene.meta["osc"]["kp"] == [150.0] * 6  # robosuite's packaged osc_pose.json
     assert scene.meta["goal"][0]["kind"] == "in_site"
+
+
+def test_without_libero_the_registry_is_the_scene_cache(tmp_path, monkeypatch):
+    """A machine with only mujoco / mjx / warp (no LIBERO) lists, finds and loads the cached tasks."""
+    import json
+    import lzma
+    import sys
+
+    import mujoco
+
+    from svla_jax.sim.scene import CACHE_VERSION
+
+    from svla_jax.sim import tasks
+
+    for name in ("libero", "libero.libero"):  # `from libero.libero import ...` now raises ModuleNotFoundError
+        monkeypatch.setitem(sys.modules, name, None)
+    tasks._libero_tasks.cache_clear()  # earlier tests' registry (failed imports are not cached)
+    model = mujoco.MjModel.from_xml_string("<mujoco><worldbody><body><freejoint/><geom size='0.1'/></body>"
+                                           "</worldbody></mujoco>")
+    entry = tmp_path / "object" / "03"
+    entry.mkdir(parents=True)
+    mujoco.mj_saveModel(model, str(tmp_path / "model.mjb"))
+    (entry / "model.mjb.xz").write_bytes(lzma.compress((tmp_path / "model.mjb").read_bytes()))
+    np.save(entry / "init_states.npy", np.zeros((2, 1 + model.nq + model.nv)))
+    (entry / "meta.json").write_text(json.dumps({"cache_version": CACHE_VERSION, "suite": "object", "task_id": 3,
+                                                 "task_name": "pick_up_the_cube", "language": "pick up the cube"}))
+
+    assert list_tasks("libero_object", cache_dir=tmp_path) == ["pick_up_the_cube"]
+    assert get_task("object", 3, cache_dir=tmp_path) == get_task("object", "pick_up_the_cube", cache_dir=tmp_path)
+    with pytest.raises(ValueError, match=r"(?s)unknown task 0 .*3: pick_up_the_cube"):
+        get_task("object", 0, cache_dir=tmp_path)
+    scene = load_scene("object", "3", cache_dir=tmp_path, build_if_missing=False)  # from model.mjb.xz
+    assert scene.task.language == "pick up the cube" and scene.mj_model.nq == 7 and scene.init_states.shape == (2, 14)
+    with pytest.raises(ValueError, match=r"LIBERO is not installed .* holds no task of suite 'goal'"):
+        list_tasks("goal", cache_dir=tmp_path)

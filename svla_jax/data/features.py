@@ -21,10 +21,7 @@ import numpy as np
 import tensorflow_datasets as tfds
 
 from svla_jax.data.errors import FeatureSpecError
-
-STATE_DIM = 8  # eef position 3, axis-angle 3, gripper qpos 2
-JOINT_STATE_DIM = 7
-ACTION_DIM = 7  # delta eef position 3, delta axis-angle 3, gripper (-1 open, +1 close as stored)
+from svla_jax.data.step_dims import ACTION_DIM, JOINT_STATE_DIM, STATE_DIM  # noqa: F401 (re-exported)
 
 IMAGE = "steps/observation/image"
 WRIST_IMAGE = "steps/observation/wrist_image"

@@ -33,7 +33,7 @@ import numpy as np
 
 from svla_jax.atomic_file import atomic_path
 from svla_jax.data.errors import StatisticsError
-from svla_jax.data.features import ACTION_DIM, STATE_DIM
+from svla_jax.data.step_dims import ACTION_DIM, STATE_DIM
 from svla_jax.data.gripper import gripper_to_open_fraction
 
 STATISTICS_FILE = "dataset_statistics.json"

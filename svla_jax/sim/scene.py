@@ -135,10 +135,8 @@ def build_scene(suite: str, task_id: int, cache_dir=None) -> pathlib.Path:
 
 
 def load_scene(suite: str, task_id: int | str, cache_dir=None, build_if_missing: bool = True) -> Scene:
-    """The cached scene of a task, building it first if absent or stale."""
-    import mujoco
-
-    task = get_task(suite, task_id)
+    """The cached scene of a task, building it first if absent or stale (building needs LIBERO)."""
+    task = get_task(suite, task_id, cache_dir)
     path = task_dir(cache_dir or default_cache_dir(), task.suite, task.task_id)
     meta_path = path / "meta.json"
     meta = json.loads(meta_path.read_text()) if meta_path.is_file() else None
@@ -148,8 +146,21 @@ def load_scene(suite: str, task_id: int | str, cache_dir=None, build_if_missing:
                                     f"`python -m svla_jax.sim.build_cache --suite {task.suite}`")
         build_scene(task.suite, task.task_id, cache_dir)
         meta = json.loads(meta_path.read_text())
-    mj_model = mujoco.MjModel.from_binary_path(str(path / "model.mjb"))
-    return Scene(task=task, mj_model=mj_model, init_states=np.load(path / "init_states.npy"), meta=meta)
+    return Scene(task=task, mj_model=_read_model(path), init_states=np.load(path / "init_states.npy"), meta=meta)
+
+
+def _read_model(path: pathlib.Path):
+    """The entry's MjModel: model.mjb, or model.mjb.xz (xz-compressed, for transfers) where that is absent."""
+    import lzma
+
+    import mujoco
+
+    if (path / "model.mjb").is_file():
+        return mujoco.MjModel.from_binary_path(str(path / "model.mjb"))
+    if (path / "model.mjb.xz").is_file():
+        raw = lzma.decompress((path / "model.mjb.xz").read_bytes())
+        return mujoco.MjModel.from_binary_path("model.mjb", {"model.mjb": raw})
+    raise FileNotFoundError(f"{path} has neither model.mjb nor model.mjb.xz")
 
 
 def load_scene_dir(path) -> Scene:
@@ -158,10 +169,6 @@ def load_scene_dir(path) -> Scene:
     For machines that have only mujoco/mjx/warp (the GPU box): copy a task directory built elsewhere.
     `model.mjb.xz` (xz-compressed, for transfers) is read when `model.mjb` is absent.
     """
-    import lzma
-
-    import mujoco
-
     path = pathlib.Path(path)
     meta_path = path / "meta.json"
     if not meta_path.is_file():
@@ -170,13 +177,7 @@ def load_scene_dir(path) -> Scene:
     meta = json.loads(meta_path.read_text())
     if meta.get("cache_version") != CACHE_VERSION:
         raise ValueError(f"{path}: cache_version {meta.get('cache_version')}, this code reads {CACHE_VERSION}; rebuild it")
-    if (path / "model.mjb").is_file():
-        mj_model = mujoco.MjModel.from_binary_path(str(path / "model.mjb"))
-    elif (path / "model.mjb.xz").is_file():
-        raw = lzma.decompress((path / "model.mjb.xz").read_bytes())
-        mj_model = mujoco.MjModel.from_binary_path("model.mjb", {"model.mjb": raw})
-    else:
-        raise FileNotFoundError(f"{path} has neither model.mjb nor model.mjb.xz")
+    mj_model = _read_model(path)
     task = TaskInfo(suite=meta["suite"], task_id=meta["task_id"], name=meta["task_name"],
                     language=meta["language"], bddl_path="", init_states_path="")
     return Scene(task=task, mj_model=mj_model, init_states=np.load(path / "init_states.npy"), meta=meta)
