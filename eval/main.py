@@ -131,6 +131,9 @@ def main(argv: list[str] | None = None) -> int:
 
     cpu_flags.apply()  # before JAX starts (a no-op once it has)
     cpu_flags.quiet_warp()
+    from svla_jax import compile_cache
+
+    compile_cache.enable()  # a rerun (another checkpoint of the config) loads each task's program
     # Warp's buffers and CUDA graphs live outside XLA's pool: a preallocated pool (90% in bench/gpu_run.sh)
     # left too little at 2048 worlds on an 80 GB H100 (2026-12-22, "Warp CUDA error 2: out of memory");
     # without preallocation 2048-8192 worlds ran. Set XLA_PYTHON_CLIENT_PREALLOCATE=true to override.

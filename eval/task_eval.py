@@ -78,7 +78,9 @@ def evaluate_task(policy, suite: str, task_id: int, trial_ids: Sequence[int], op
     run = make_rollout(env, act, protocol, progress=progress, prepare=make_instruction_fn(policy.model, prompt))
     indices = jnp.asarray(trial_ids)
     t0 = time.perf_counter()
-    compiled = run.lower(policy.params, indices).compile()
+    lowered = run.lower(policy.params, indices)
+    trace_s = time.perf_counter() - t0  # tracing and lowering: the part a compilation-cache hit still pays
+    compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
     if on_start is not None:
         on_start(protocol.num_queries)
@@ -105,7 +107,7 @@ def evaluate_task(policy, suite: str, task_id: int, trial_ids: Sequence[int], op
            "buffer_overflow_trials": trial_ids[overflow].tolist(), "max_steps": protocol.max_steps,
            "exec_steps": protocol.exec_steps, "wait_steps": protocol.wait_steps, "image_size": options.image_size,
            "center_crop": center_crop, "statistics": stats_name, "env_steps": int(env_steps), "seconds": seconds,
-           "compile_seconds": compile_s, "env_steps_per_s": env_steps / seconds, "solver": env.solver,
+           "compile_seconds": compile_s, "trace_seconds": trace_s, "env_steps_per_s": env_steps / seconds, "solver": env.solver,
            "devices": [str(jax.devices()[0])]}
     arrays = {"final_frames": np.asarray(result.final_frames), "success": success, "video": np.asarray(result.video)}
     return row, arrays

@@ -45,6 +45,9 @@ def main(argv: list[str] | None = None) -> int:
     from train import distributed
 
     distributed.initialize(args.coordinator, args.num_processes, args.process_id)
+    from svla_jax import compile_cache
+
+    compile_cache.enable()  # a resumed or repeated run loads its compiled steps
     try:
         config = load_config(args.config, overrides)
     except ConfigError as error:
