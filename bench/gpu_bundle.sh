@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Pack what the GPU machine's sim benchmark needs into three transfers (.whl/b1..b3, <= 48 MB each; more if larger),
+# Pack what the GPU machine's sim benchmark needs into few transfers (.whl/b1..bN, <= 48 MB each: 4 with Warp's cache),
 # instead of the four that ../shared/gpu/wheels.sh's folders and the scene's parts take:
 #   bash bench/gpu_bundle.sh [SCENE_DIR]   (default ~/.cache/svla_jax/sim/spatial/00; ~6 min on 2 cores)
 # The wheels are unpacked here and re-compressed as one xz tar (zip's deflate leaves warp.so at 115 MB;

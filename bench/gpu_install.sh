@@ -3,7 +3,7 @@
 # install them into /tmp/site (no registry there), and rebuild the scene cache entry sent in parts.
 set -e
 cd /root/whl
-# or one bundle in parts (.whl/b1..b3, ~48 MB each: three transfers instead of four): an xz tar of the
+# or one bundle in parts (.whl/b1..bN, <= 48 MB each, bench/gpu_bundle.sh): an xz tar of the
 # wheels already unpacked (warp-lang without its CPU compiler and examples, which a GPU run never loads)
 # beside the scene entry
 if ls /root/whl/bundle.part.* >/dev/null 2>&1; then

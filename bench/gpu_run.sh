@@ -17,9 +17,9 @@
 # Prepare on the development machine first (all git-ignored; name them in the call's `carry`):
 #   mkdir -p .gpu_site && cp -r .venv/lib/python3.11/site-packages/{ml_collections,absl} .gpu_site/
 #   for the sim part also the MuJoCo wheels and a scene: `bash bench/gpu_bundle.sh` packs both into
-#   .whl/b1..b3, three transfers (one call each, carry [".whl/bN"]: `mkdir -p /root/whl && cp .whl/bN/*
-#   /root/whl/`; .gpu_site beside the last, then `bash bench/gpu_install.sh && ...` as below; a fourth
-#   where Warp's kernel cache travels too: SIM_SAVE_WARP_CACHE below). Or, in four
+#   .whl/b1..bN, one transfer each (carry [".whl/bN"]: `mkdir -p /root/whl && cp .whl/bN/*
+#   /root/whl/`; .gpu_site beside the last, then `bash bench/gpu_install.sh && ...` as below; four of
+#   37 MB with Warp's kernel cache, SIM_SAVE_WARP_CACHE below). Or, in four
 #   transfers, the wheels (../shared/gpu/wheels.sh; mujoco.mjx imports trimesh, which the machine
 #   lacks) and a scene cache entry:
 #     ../shared/gpu/wheels.sh mujoco==3.17.0 mujoco-mjx==3.17.0 warp-lang==1.18.0 trimesh==5.2.4

@@ -116,8 +116,9 @@ def main() -> None:
     p.add_argument("--render-cache", default="on", help="on, off, or on,off: render.CameraRenderer's cache_static")
     p.add_argument("--constraints-per-world", type=comma_list(int), default=[1024],
                    help="Env's constraint-row buffer per world (MJX-warp's njmax), comma list; rows past it "
-                        "are dropped: buffer_overflow_worlds counts the worlds that lost some (the peak_constraints_per_world "
-                        "sample, taken at the last substep of each control step, can miss them)")
+                        "are dropped: buffer_overflow_worlds counts the worlds that lost some (the "
+                        "peak_constraints_per_world sample, taken at the last substep of each control step, "
+                        "can miss them)")
     add_solver_args(p)
     p.add_argument("--profile", help="a jax.profiler trace of the first measurement's rollout under DIR")
     p.add_argument("--out", default="sim_speed.json")

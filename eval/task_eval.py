@@ -107,7 +107,8 @@ def evaluate_task(policy, suite: str, task_id: int, trial_ids: Sequence[int], op
            "buffer_overflow_trials": trial_ids[overflow].tolist(), "max_steps": protocol.max_steps,
            "exec_steps": protocol.exec_steps, "wait_steps": protocol.wait_steps, "image_size": options.image_size,
            "center_crop": center_crop, "statistics": stats_name, "env_steps": int(env_steps), "seconds": seconds,
-           "compile_seconds": compile_s, "trace_seconds": trace_s, "env_steps_per_s": env_steps / seconds, "solver": env.solver,
+           "compile_seconds": compile_s, "trace_seconds": trace_s, "env_steps_per_s": env_steps / seconds,
+           "solver": env.solver,
            "devices": [str(jax.devices()[0])]}
     arrays = {"final_frames": np.asarray(result.final_frames), "success": success, "video": np.asarray(result.video)}
     return row, arrays

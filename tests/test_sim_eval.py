@@ -110,6 +110,7 @@ def test_eval_main_runs_and_resumes(run_dir, single_eval, capsys):
     assert row["buffer_overflow_trials"] == []
     # the scene's own solver (LIBERO: 100 Newton iterations) unless --solver names a preset
     assert row["solver"]["preset"] == "default" and row["solver"]["iterations"] == 100
+    assert 0 < row["trace_seconds"] <= row["compile_seconds"]
     for name in ("success_rates.png", "spatial_00.png", "spatial_00.gif"):
         assert (out / name).stat().st_size > 100, name
     # a rerun in the same --out finds the task done and only rewrites the summary
