@@ -40,25 +40,19 @@ export PYTHONPATH="$PWD:$PWD/.gpu_site:/tmp/site:${PYTHONPATH:-}"
 export HF_HUB_OFFLINE=1 TF_CPP_MIN_LOG_LEVEL=2 XLA_PYTHON_CLIENT_MEM_FRACTION=0.9
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > "$OUT/gpu.csv" 2>&1
 part=${1:-latency}
-# pack_out SRC DEST: SRC's bytes xz-compressed (preset 9) into DEST, or into DEST.part.00, .01, ... of
-# 15 MiB each where it comes to more (a file comes back from $OUT only under 16 MiB; cat the parts)
+# pack_out DEST PRESET < DATA: the data xz-compressed at PRESET (xz -T0: a thread per block of the preset's
+# size) into DEST, split into DEST.part.00, .01, ... of 15 MiB each where it comes to more (a file comes back
+# from $OUT only under 16 MiB; cat the parts)
 pack_out() {
-  python3 -c '
-import lzma, sys
-packed, part = lzma.compress(open(sys.argv[1], "rb").read(), preset=9), 15 << 20
-if len(packed) <= part:
-    open(sys.argv[2], "wb").write(packed)
-else:
-    for i in range(0, len(packed), part):
-        open(f"{sys.argv[2]}.part.{i // part:02d}", "wb").write(packed[i:i + part])
-' "$1" "$2"
+  xz -T0 -"$2" > "$1" || return
+  if [ "$(stat -c %s "$1")" -gt $((15 << 20)) ]; then split -b 15M -d "$1" "$1.part." && rm "$1"; fi
 }
 # a profiler trace's own folders nest too deep to come back from the machine: one flat copy of its XPlane,
 # xz-compressed (bench.profile_summary reads .xplane.pb.xz; the 2048-world sim trace, 75 MB, packs to
 # 16.8 MB at xz's preset 6, which stayed behind, and to 8.1 MB at 9)
 flat_trace() {
   f=$(find "$1" -name '*.xplane.pb' 2>/dev/null | head -n 1)
-  [ -n "$f" ] && pack_out "$f" "$2.xz"
+  [ -n "$f" ] && pack_out "$2.xz" 9 < "$f"
 }
 # the first of the given --xla_gpu_command_buffer_update_mode values that this jaxlib's flag parser accepts
 # (an unknown value aborts XLA at start-up; the parse is the same on the CPU backend, so no GPU is needed)
@@ -239,8 +233,9 @@ case "$part" in
     # bench/gpu_bundle.sh sends them along, so gpu_install.sh restores them and the next machine skips it
     if [ -n "${SIM_SAVE_WARP_CACHE:-}" ]; then
       cache=${WARP_CACHE_PATH:-$HOME/.cache/warp}
-      # xz -T0 -6: pack_out's single-threaded preset 9 would spend minutes of device time on ~100s of MB
-      tar cf - -C "$cache" . | xz -T0 -6 | split -b 15M -d - "$OUT/warp_cache.tar.xz.part."
+      # preset 6, not the traces' 9: its smaller blocks keep all cores busy on ~40 MB (preset 9's 192 MiB
+      # blocks run on one)
+      tar cf - -C "$cache" . | pack_out "$OUT/warp_cache.tar.xz" 6
       echo "warp cache: $(du -sh "$cache" | cut -f1) as $(du -ch "$OUT"/warp_cache.tar.xz* | tail -1 | cut -f1) packed" >> "$OUT/status.txt"
     fi
     ;;

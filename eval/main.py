@@ -73,10 +73,10 @@ def _suites(name: str) -> list[str]:
 
 
 def _task_ids(suite: str, spec: str, cache_dir=None) -> list[int]:
-    from svla_jax.sim.tasks import get_task, list_tasks
+    from svla_jax.sim.tasks import get_task, suite_tasks
 
     if spec == "all":  # LIBERO's ten, or without LIBERO the cached ones (svla_jax.sim.tasks)
-        return [get_task(suite, name, cache_dir).task_id for name in list_tasks(suite, cache_dir)]
+        return [task.task_id for task in suite_tasks(suite, cache_dir)]
     return [get_task(suite, item.strip(), cache_dir).task_id for item in spec.split(",") if item.strip()]
 
 

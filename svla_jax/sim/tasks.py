@@ -15,6 +15,8 @@ import contextlib
 import dataclasses
 import functools
 import io
+import json
+import pathlib
 
 SUITES = {"spatial": "libero_spatial", "object": "libero_object", "goal": "libero_goal", "10": "libero_10"}
 
@@ -46,8 +48,10 @@ def suite_key(suite: str) -> str:
     raise ValueError(f"unknown LIBERO suite {suite!r}; valid suites: {valid}")
 
 
-def _suite_tasks(short: str, cache_dir=None) -> tuple[TaskInfo, ...]:
-    """LIBERO's registry of suite `short`, or (LIBERO not installed) the cached tasks under `cache_dir`."""
+def suite_tasks(suite: str, cache_dir=None) -> tuple[TaskInfo, ...]:
+    """The tasks of `suite` in LIBERO's order: LIBERO's registry, or (LIBERO not installed) the tasks
+    cached under `cache_dir`, which may be some of the suite's only (so use `task_id`, not the position)."""
+    short = suite_key(suite)
     try:
         return _libero_tasks(short)
     except ModuleNotFoundError as error:
@@ -57,10 +61,7 @@ def _suite_tasks(short: str, cache_dir=None) -> tuple[TaskInfo, ...]:
 
 
 def _cached_tasks(short: str, cache_dir=None) -> tuple[TaskInfo, ...]:
-    import json
-    import pathlib
-
-    from svla_jax.sim.scene import default_cache_dir
+    from svla_jax.sim.scene import default_cache_dir  # scene imports this module
 
     root = pathlib.Path(cache_dir or default_cache_dir()) / short
     tasks = []
@@ -96,8 +97,8 @@ def _libero_tasks(short: str) -> tuple[TaskInfo, ...]:
 
 
 def list_tasks(suite: str, cache_dir=None) -> list[str]:
-    """Task names of `suite` in LIBERO's order (index i is task_id i; without LIBERO, the cached tasks)."""
-    return [t.name for t in _suite_tasks(suite_key(suite), cache_dir)]
+    """Task names of `suite` in LIBERO's order (with LIBERO, index i is task_id i; see suite_tasks)."""
+    return [t.name for t in suite_tasks(suite, cache_dir)]
 
 
 def get_task(suite: str, task: int | str, cache_dir=None) -> TaskInfo:
@@ -105,7 +106,7 @@ def get_task(suite: str, task: int | str, cache_dir=None) -> TaskInfo:
 
     cache_dir: where to look for the tasks when LIBERO is not installed (module docstring).
     """
-    tasks = _suite_tasks(suite_key(suite), cache_dir)
+    tasks = suite_tasks(suite, cache_dir)
     if isinstance(task, str) and not task.isdigit():
         for info in tasks:
             if info.name == task:
