@@ -6,6 +6,12 @@ cd /root/whl
 # or one bundle in parts (.whl/b1..bN, <= 48 MB each, bench/gpu_bundle.sh): an xz tar of the
 # wheels already unpacked (warp-lang without its CPU compiler and examples, which a GPU run never loads)
 # beside the scene entry
+# more scene cache entries, one transfer each (a folder sceneNN/ with meta.json, init_states.npy and
+# model.mjb.xz, which load_scene reads as it is): /root/scene/NN
+for extra in /root/whl/scene[0-9][0-9]; do
+  [ -d "$extra" ] || continue
+  mkdir -p "/root/scene/${extra#/root/whl/scene}" && cp "$extra"/* "/root/scene/${extra#/root/whl/scene}/"
+done
 if ls /root/whl/bundle.part.* >/dev/null 2>&1; then
   mkdir -p /root/bundle /tmp/site /root/scene/00
   cat /root/whl/bundle.part.* | tar x -C /root/bundle && rm /root/whl/bundle.part.*

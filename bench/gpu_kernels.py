@@ -249,8 +249,8 @@ def forward_launches(name: str, batch_size: int, packed: bool, prompt_len: int =
                             projections="fused", instruction_cached=True, lora="merged")
 
 
-def train_step_launches(batch_size: int = 16, lora_backward: str = "explicit",
-                        lora_separate_gemms: bool = False) -> dict:
+def train_step_launches(batch_size: int = 16, lora_backward: str | None = None,
+                        lora_separate_gemms: bool | None = None) -> dict:
     """The same count for bench.train_step's full-size JAX step (jax_cudnn: LoRA r=64, cuDNN attention, one
     device), compiled for the abstract H100."""
     import jax
@@ -279,8 +279,8 @@ def train_step_launches(batch_size: int = 16, lora_backward: str = "explicit",
     batch = jax.tree.map(lambda s: placed(s, batch_sharding(mesh)), batch)
     key = placed(jax.ShapeDtypeStruct((2,), jnp.uint32), jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec()))
     return _compiled_record(step.lower(state, batch, key), program="train_step jax_cudnn", batch=batch_size,
-                            lora_rank=cfg.lora.rank, lora_backward=lora_backward,
-                            lora_separate_gemms=lora_separate_gemms)
+                            lora_rank=cfg.lora.rank, lora_backward=cfg.lora.backward,
+                            lora_separate_gemms=cfg.lora.separate_gemms)
 
 
 def main(argv=None):
@@ -291,9 +291,9 @@ def main(argv=None):
     parser.add_argument("--configs", default="semanticvla")
     parser.add_argument("--batch", type=int, default=1)
     parser.add_argument("--pack-vectors", default="yes", choices=["no", "yes", "both"])
-    parser.add_argument("--lora-backward", default="explicit", choices=["explicit", "autodiff"],
+    parser.add_argument("--lora-backward", choices=["explicit", "autodiff"],
                         help="train-step: model.lora.backward (bench.train_step's flag of that name)")
-    parser.add_argument("--lora-separate-gemms", default="off", choices=["on", "off"],
+    parser.add_argument("--lora-separate-gemms", choices=["on", "off"],
                         help="train-step: model.lora.separate_gemms (bench.train_step's flag of that name)")
     parser.add_argument("--top", type=int, default=40, help="how many by-source rows each JSON line keeps")
     parser.add_argument("--out", default=None, help="append the JSON lines here too")
@@ -301,7 +301,8 @@ def main(argv=None):
     packings = {"no": (False,), "yes": (True,), "both": (False, True)}[args.pack_vectors]
     if args.program == "train-step":
         records = [train_step_launches(lora_backward=args.lora_backward,
-                                       lora_separate_gemms=args.lora_separate_gemms == "on")]
+                                       lora_separate_gemms=None if args.lora_separate_gemms is None
+                                       else args.lora_separate_gemms == "on")]
     else:
         records = (forward_launches(name, args.batch, packed) for name in args.configs.split(",") for packed in packings)
     for record in records:

@@ -89,6 +89,8 @@ case "$part" in
       # (mode cublas: command buffers on, XLA's Triton GEMMs off, so every matmul goes to cuBLAS)
       flags=""; [ "$mode" = off ] && flags="--xla_gpu_enable_command_buffer="
       case "$mode" in cublas*) flags="--xla_gpu_enable_triton_gemm=false" ;; esac
+      # (mode cublaslt: that, with XLA's GEMMs through cuBLASLt, whose algorithms XLA's autotuner then picks from)
+      [ "$mode" = cublaslt ] && flags="--xla_gpu_enable_triton_gemm=false --xla_gpu_enable_cublaslt=true"
       # (cublas-never / cublas-skiptemp / cublas-capture: also an XLA command buffer update mode that
       # records the CUDA graph once against stable virtual addresses and remaps the buffers under it,
       # instead of updating its nodes when a buffer moves; the JSON line's fresh_inputs_check shows the
@@ -191,6 +193,8 @@ case "$part" in
     # LORA_SEPARATE=1: the adapter's GEMMs kept apart from the base layer's (model.lora.separate_gemms=True, the
     # byte count's steps 2 and 4; the default until 2026-12-22's H100 run timed it 1.9% slower)
     [ -n "${LORA_SEPARATE:-}" ] && train_baseline lora_separate --lora-separate-gemms on
+    # TRAIN_XLA_VARIANT="FLAGS": the cuDNN step once more under XLA_FLAGS=FLAGS (e.g. --xla_gpu_enable_cublaslt=true)
+    [ -n "${TRAIN_XLA_VARIANT:-}" ] && (export XLA_FLAGS="$TRAIN_XLA_VARIANT"; train_baseline xla_variant)
     # BASELINE_TREE=DIR: the same step from an earlier commit's code, on the same machine: DIR is a git worktree
     # of it, carried with the call (git worktree add .baseline_tree REV; echo .baseline_tree >> .git/info/exclude;
     # git -C .baseline_tree rev-parse --short HEAD > .baseline_tree/REV; carry [".baseline_tree", ".gpu_site"]);
@@ -242,15 +246,22 @@ case "$part" in
   eval)
     export MUJOCO_GL=egl
     # eval.main reads <sim-cache>/<suite>/<task>/: the bundle's one entry (gpu_install.sh) under that layout
-    mkdir -p /root/simcache/spatial && ln -sfn /root/scene/00 /root/simcache/spatial/00
-    # EVAL_SOLVERS: eval.main --solver presets, space list; EVAL_TRIALS (<= 50 packaged initial states);
-    # EVAL_ARGS: more eval.main flags (e.g. --max-steps 60)
+    # (and any further entry gpu_install.sh restored: /root/scene/NN is LIBERO-Spatial task NN)
+    mkdir -p /root/simcache/spatial
+    for scene in /root/scene/[0-9][0-9]; do ln -sfn "$scene" "/root/simcache/spatial/${scene##*/}"; done
+    # EVAL_SOLVERS: eval.main --solver presets, space list, run in order (a preset named twice runs twice, the
+    # second time from JAX's persistent compilation cache; SVLA_COMPILE_CACHE=off runs every one cold);
+    # EVAL_TASKS: LIBERO-Spatial task ids (default 0; each needs its scene entry); EVAL_TRIALS (<= 50 packaged
+    # initial states); EVAL_ARGS: more eval.main flags (e.g. --workers-per-device 2); EVAL_TAG: a prefix of
+    # the runs' names, for a second `eval` in one call. status.txt has each run's wall time, set-up included
+    run=0
     for solver in ${EVAL_SOLVERS:-default fast}; do
+      run=$((run + 1)); name="${EVAL_TAG:-}${run}_$solver"; start=$SECONDS
       timeout "${EVAL_TIMEOUT:-240}" python -m eval.main --checkpoint "${EVAL_CHECKPOINT:-runs/demo/run}" \
-        --suite spatial --tasks 0 --trials "${EVAL_TRIALS:-50}" --sim-cache /root/simcache --solver "$solver" \
-        --no-progress --out "/root/eval/$solver" ${EVAL_ARGS:-} > "$OUT/eval_$solver.log" 2>&1
-      echo "eval $solver exit $?" >> "$OUT/status.txt"
-      cat "/root/eval/$solver/results.jsonl" >> "$OUT/eval_results.jsonl" 2>/dev/null
+        --suite spatial --tasks "${EVAL_TASKS:-0}" --trials "${EVAL_TRIALS:-50}" --sim-cache /root/simcache \
+        --solver "$solver" --no-progress --out "/root/eval/$name" ${EVAL_ARGS:-} > "$OUT/eval_$name.log" 2>&1
+      echo "eval $name exit $? wall $((SECONDS - start)) s (tasks ${EVAL_TASKS:-0}; ${EVAL_ARGS:-})" >> "$OUT/status.txt"
+      cat "/root/eval/$name/results.jsonl" >> "$OUT/eval_results.jsonl" 2>/dev/null
     done
     # the pictures and summaries of every run as one file (the call returns at most 8)
     tar cf "$OUT/eval.tar" -C /root/eval . 2>/dev/null

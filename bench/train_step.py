@@ -30,8 +30,9 @@ step time / the chip's dense bf16 peak), compile_s. `--flops-only` prints the FL
 compiling (any machine).
 `--devices N --fsdp F` runs the JAX step over an (N / F, F) (data, fsdp) mesh with --batch per device
 (bench/train_scaling.py sweeps it for issue 8); XLA cost analysis then counts FLOPs per device.
-No tensorflow or ml_collections imports: the model config is built here (same values as
-configs/common.py's semanticvla()).
+No tensorflow or ml_collections imports: the model config is built here, with the values of
+configs/semanticvla.py (and its tiny variant) in bf16; tests/test_bench_train_scaling.py checks that they
+stay the same.
 """
 from __future__ import annotations
 
@@ -47,15 +48,17 @@ import sys
 import tempfile
 import time
 
-LORA_TARGETS = r"^(llm/layers_\d+|dino/blocks_\d+|siglip/blocks_\d+)/"  # = configs/common.py LORA_TARGETS
-PROMPT_LEN, TEXT_LEN = 48, 64  # = configs/common.py semanticvla()
-TINY_PROMPT_LEN, TINY_TEXT_LEN = 40, 24  # = configs/common.py tiny()
+# configs/semanticvla.py's values (tests/test_bench_train_scaling.py compares them)
+LORA_TARGETS = r"^(llm/layers_\d+|dino/blocks_\d+|siglip/blocks_\d+)/"
+PROMPT_LEN, TEXT_LEN = 48, 64
+TINY_PROMPT_LEN, TINY_TEXT_LEN = 40, 24
 PEAK_BF16_FLOPS = {"H100": 989.4e12, "H200": 989.4e12, "A100": 312e12}  # dense, SXM
 
 
 def model_config(tiny: bool, remat: bool = False, attention_impl: str | None = None,
-                 sequence_multiple: int | None = None, lora_backward: str = "explicit",
-                 lora_separate_gemms: bool = False):
+                 sequence_multiple: int | None = None, lora_backward: str | None = None,
+                 lora_separate_gemms: bool | None = None):
+    """The benchmarked SemanticVLAConfig; lora_backward / lora_separate_gemms None: LoRAConfig's defaults."""
     from svla_jax.models.llama import llama2_7b
     from svla_jax.models.lora import LoRAConfig
     from svla_jax.models.policy import SemanticVLAConfig
@@ -74,10 +77,11 @@ def model_config(tiny: bool, remat: bool = False, attention_impl: str | None = N
                                    projection_dim=48)
         llm = dataclasses.replace(llm, vocab_size=1024, width=64, depth=2, num_heads=4, num_kv_heads=2, mlp_dim=128)
         lora, pairs = LoRAConfig(rank=4, alpha=8.0, targets=LORA_TARGETS), ((0, 0),)
+    switches = {"backward": lora_backward, "separate_gemms": lora_separate_gemms}
+    lora = dataclasses.replace(lora, **{name: value for name, value in switches.items() if value is not None})
     return SemanticVLAConfig(dino=dino, siglip=siglip, text=text, llm=llm, dense_fuser_pairs=pairs, dtype=dtype,
-                             lora=dataclasses.replace(lora, backward=lora_backward,
-                                                       separate_gemms=lora_separate_gemms), remat=remat,
-                             attention_impl=attention_impl, sequence_multiple=sequence_multiple)
+                             lora=lora, remat=remat, attention_impl=attention_impl,
+                             sequence_multiple=sequence_multiple)
 
 
 REFERENCE = {"jax": "torch_full", "jax_llm": "torch"}  # each JAX step -> its like-for-like PyTorch measurement
@@ -167,8 +171,8 @@ def finish_reference_flops(proc: subprocess.Popen, timeout: float = 600) -> floa
 
 def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, devices: int = 1,
               fsdp: int = 1, flops_only: bool = False, profile: str | None = None,
-              sequence_multiple: int | None = None, lora_backward: str = "explicit",
-              lora_separate_gemms: bool = False) -> dict:
+              sequence_multiple: int | None = None, lora_backward: str | None = None,
+              lora_separate_gemms: bool | None = None) -> dict:
     """batch_size is per device: the global batch is batch_size * devices, over a (devices / fsdp, fsdp)
     ('data', 'fsdp') mesh of the first `devices` devices."""
     import jax
@@ -230,7 +234,7 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
 
     batch = jax.device_put(batch, batch_sharding(mesh))  # placed once, as the data pipeline delivers it
     reference_flops = None if flops_only or jax.default_backend() == "cpu" else \
-        start_reference_flops(step_kind, batch_size, tiny, lora_backward)
+        start_reference_flops(step_kind, batch_size, tiny, cfg.lora.backward)
     lowered = step.lower(abstract_state, batch, key)
     # FLOPs of the step as written (XLA's cost analysis of the lowered, unoptimised HLO: every dot counted at
     # 2 FLOPs per multiply-add). The compiled program's own analysis misses the GEMMs XLA hands to cuBLAS
@@ -396,11 +400,13 @@ def main(argv=None) -> int:
     parser.add_argument("--profile", help="JAX: a jax.profiler trace of 2 steps per measurement under DIR/<which>")
     parser.add_argument("--sequence-multiple", type=int, help="JAX full step: model.sequence_multiple (token "
                         "sequences padded once to a multiple of it; default: the config's auto, 8 with cuDNN)")
-    parser.add_argument("--lora-backward", default="explicit", choices=("explicit", "autodiff"),
-                        help="JAX steps: LoRA's backward pass (svla_jax/models/lora.py; autodiff is the baseline)")
-    parser.add_argument("--lora-separate-gemms", default="off", choices=("on", "off"),
+    parser.add_argument("--lora-backward", choices=("explicit", "autodiff"),
+                        help="JAX steps: LoRA's backward pass (svla_jax/models/lora.py; default: LoRAConfig's, "
+                        "explicit; autodiff is the baseline)")
+    parser.add_argument("--lora-separate-gemms", choices=("on", "off"),
                         help="JAX steps, explicit backward: keep the adapter's GEMMs apart from the base layer's "
-                        "(model.lora.separate_gemms; off, the default, lets XLA's dot merger join them)")
+                        "(model.lora.separate_gemms; default: LoRAConfig's, off, which lets XLA's dot merger join "
+                        "them)")
     parser.add_argument("--one", help=argparse.SUPPRESS)  # internal: run one measurement in this process
     parser.add_argument("--timeout", type=int, default=400, help="seconds per measurement")
     args = parser.parse_args(argv)
@@ -414,7 +420,8 @@ def main(argv=None) -> int:
         else:
             result = bench_jax(args.one, args.batch, args.steps, args.tiny, args.remat, args.devices, args.fsdp,
                                args.flops_only, os.path.join(args.profile, args.one) if args.profile else None,
-                               args.sequence_multiple, args.lora_backward, args.lora_separate_gemms == "on")
+                               args.sequence_multiple, args.lora_backward,
+                               None if args.lora_separate_gemms is None else args.lora_separate_gemms == "on")
         (out / f"{args.one}.json").write_text(json.dumps(result, indent=1))
         print(json.dumps(result), flush=True)
         return 0
@@ -430,7 +437,8 @@ def main(argv=None) -> int:
             + ["--devices", str(args.devices), "--fsdp", str(args.fsdp)] \
             + (["--profile", args.profile] if args.profile else []) \
             + (["--sequence-multiple", str(args.sequence_multiple)] if args.sequence_multiple else []) \
-            + ["--lora-backward", args.lora_backward, "--lora-separate-gemms", args.lora_separate_gemms]
+            + (["--lora-backward", args.lora_backward] if args.lora_backward else []) \
+            + (["--lora-separate-gemms", args.lora_separate_gemms] if args.lora_separate_gemms else [])
         started = time.time()
         try:
             proc = subprocess.run(command, capture_output=True, text=True, timeout=args.timeout, env=dict(os.environ))

@@ -9,7 +9,8 @@ Each task runs its trials as parallel MJX worlds (trial i starts from LIBERO's p
 with physics, rendering, the policy and the BDDL success checks in one jitted program
 (eval/rollout.py). The protocol is SPEC section 4's: 10 wait steps, the suite's step limit, the whole
 action chunk executed open loop, 256 px images flipped 180 degrees. Results go to --out as each task
-finishes (results.jsonl; a rerun with the same --out resumes after the last finished task), then
+finishes (results.jsonl; a rerun with the same --out and settings resumes after the last finished task; other
+settings, such as a workdir whose latest checkpoint has moved on, are an error), then
 summary.json, success_rates.png and per-task frame grids / GIFs (eval/report.py).
 Exit status: 0 done, 2 bad arguments or checkpoint.
 """
@@ -44,7 +45,12 @@ def parse(argv: list[str]):
     p.add_argument("--devices", default="1",
                    help="GPUs to spread each task's trials over, one worker process each (eval/workers.py): "
                         "a count or all")
+    p.add_argument("--workers-per-device", type=int, default=1,
+                   help="processes per GPU, which share its tasks (eval/workers.py): each task's render context, "
+                        "tracing and compiling are host work, so several prepare tasks side by side (each holds "
+                        "its own copy of the policy on the GPU)")
     p.add_argument("--worker", help=argparse.SUPPRESS)  # i/n: run trial slice i of n (set by eval/workers.py)
+    p.add_argument("--worker-tasks", help=argparse.SUPPRESS)  # key,...: only these tasks (set by eval/workers.py)
     p.add_argument("--video-trials", type=int, default=4, help="trials recorded in each task's GIF (0: none)")
     p.add_argument("--contacts-per-world", type=int,
                    help="the simulator's contact buffer per world (default: svla_jax.sim.Env's; raise it if a "
@@ -112,6 +118,39 @@ def _options(args):
                        solver=args.solver)
 
 
+def _run_settings(args, overrides: list[str]) -> dict:
+    """What a task's result depends on besides the task: recorded in every row, compared on resume."""
+    from eval.policy_loading import checkpoint_source
+
+    absolute = lambda path: str(pathlib.Path(path).expanduser().absolute()) if path else None
+    return {"checkpoint": checkpoint_source(args.checkpoint), "config": args.config, "assets": absolute(args.assets),
+            "config_overrides": sorted(overrides), "weights": args.weights, "trials": args.trials,
+            "max_steps": args.max_steps, "wait_steps": args.wait_steps, "exec_steps": args.exec_steps,
+            "image_size": args.image_size, "center_crop": args.center_crop, "unnorm_key": args.unnorm_key,
+            "solver": args.solver, "contacts_per_world": args.contacts_per_world,
+            "constraints_per_world": args.constraints_per_world}
+
+
+def _check_resumable(out: pathlib.Path, rows: list[dict], settings: dict) -> None:
+    """Raises ValueError naming each setting in which the finished rows differ from this run's: resuming would mix
+    two evaluations in one summary (a workdir's checkpoint that moved on to a later step, other trials...)."""
+    from eval.report import RESULTS_FILE
+
+    differ = {}
+    for row in rows:
+        for key, value in (row.get("settings") or {}).items():
+            if key in settings and value != settings[key]:
+                differ.setdefault(key, (value, settings[key]))
+    if differ:
+        listed = "; ".join(f"{key}: {old!r} there, {new!r} now" for key, (old, new) in differ.items())
+        raise ValueError(f"{out / RESULTS_FILE} holds tasks evaluated with other settings ({listed}); rerun with "
+                         f"those, give another --out, or delete {out / RESULTS_FILE} to start over")
+    unchecked = sum("settings" not in row for row in rows)
+    if unchecked:
+        print(f"warning: {unchecked} finished task(s) in {out / RESULTS_FILE} predate recorded settings; "
+              "they are kept unchecked", file=sys.stderr)
+
+
 def _worker_slice(spec: str, trials: int) -> range:
     from eval.workers import split_trials
 
@@ -142,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     args, overrides = parse(argv)
     from eval.report import (append_result, plot_success_rates, read_results, save_task_pictures, summarize,
                              task_key, write_summary)
-    from eval.workers import device_count, merge_task, run_workers, split_trials
+    from eval.workers import device_count, merge_task, plan_workers, run_workers, split_trials, workers_of
 
     try:
         plan = [(suite, task) for suite in _suites(args.suite) for task in _task_ids(suite, args.tasks, args.sim_cache)]
@@ -158,7 +197,12 @@ def main(argv: list[str] | None = None) -> int:
         if not pathlib.Path(args.checkpoint).exists():
             raise ValueError(f"checkpoint {pathlib.Path(args.checkpoint).absolute()} does not exist; give a training "
                              f"workdir, a <workdir>/checkpoints/<step> directory, or a `python -m svla_jax.port` output")
-        workers = 1 if args.worker else len(split_trials(args.trials, device_count(args.devices)))
+        devices = 1 if args.worker else len(split_trials(args.trials, device_count(args.devices)))
+        if args.workers_per_device < 1:
+            raise ValueError(f"--workers-per-device must be >= 1, got {args.workers_per_device}")
+        if args.worker_tasks is not None:  # a worker's share of the parent's tasks
+            share = set(args.worker_tasks.split(","))
+            plan = [(s, t) for s, t in plan if task_key(s, t) in share]
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
@@ -166,19 +210,28 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     done = read_results(out)
     rows = [done[task_key(s, t)] for s, t in plan if task_key(s, t) in done]
+    settings = _run_settings(args, overrides)
+    try:
+        _check_resumable(out, rows, settings)
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
     if rows and not args.worker:
         print(f"resuming in {out}: {len(rows)} of {len(plan)} tasks already evaluated", flush=True)
     todo = [(s, t) for s, t in plan if task_key(s, t) not in done]
-    if todo and workers > 1:
-        passed = [a for a, b in zip(argv, [None] + argv) if a not in ("--out", "--devices")
-                  and b not in ("--out", "--devices") and not a.startswith(("--out=", "--devices="))]
+    workers = plan_workers(devices, 1 if args.worker else args.workers_per_device, [task_key(*t) for t in todo])
+    if todo and len(workers) > 1:
+        own = ("--out", "--devices", "--workers-per-device")  # each worker gets its own
+        passed = [a for a, b in zip(argv, [None] + argv) if a not in own and b not in own
+                  and not a.startswith(tuple(f"{flag}=" for flag in own))]
         code = run_workers(passed, out, workers)
         if code != 0:
             print(f"error: a worker failed (exit status {code}); its output is above, prefixed [worker i/n]",
                   file=sys.stderr)
             return code
         for number, (suite, task) in enumerate(todo, len(rows) + 1):
-            row, pictures = merge_task(out, workers, task_key(suite, task))
+            row, pictures = merge_task(out, workers_of(workers, task_key(suite, task)), task_key(suite, task))
+            row["settings"] = settings
             row["pictures"] = [p.name for p in save_task_pictures(
                 out, task_key(suite, task), pictures["final_frames"], pictures["success"],
                 pictures["video"][:, :args.video_trials])]
@@ -212,6 +265,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"error: {error}", file=sys.stderr)
                 return 2
             bar.close()
+            row["settings"] = settings
             if args.worker:
                 import numpy as np
 
@@ -226,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     meta = {"checkpoint": rows[0]["checkpoint"] if rows else str(pathlib.Path(args.checkpoint).absolute()),
             "step": rows[0]["step"] if rows else None, "suite": args.suite, "trials_per_task": args.trials,
-            "workers": workers}
+            "workers": len(workers)}
     summary = summarize(rows, meta)
     write_summary(out, summary)
     plot_success_rates(out, rows)

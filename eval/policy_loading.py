@@ -59,6 +59,13 @@ def _step_dir(path: pathlib.Path) -> pathlib.Path | None:
     return root / str(steps[0]) if steps else None
 
 
+def checkpoint_source(checkpoint: str | pathlib.Path) -> str:
+    """What `load_policy(checkpoint).source` will be, without loading it: a training workdir's latest readable
+    step directory (so it changes as training goes on), else the absolute path itself."""
+    path = pathlib.Path(checkpoint).expanduser().absolute()
+    return str(_step_dir(path) or path) if path.exists() else str(path)
+
+
 def _restore_params(directory: pathlib.Path) -> dict:
     """An Orbax PyTree of arrays restored onto the default device in its stored dtypes."""
     import orbax.checkpoint as ocp

@@ -1,16 +1,27 @@
-"""Evaluation over several GPUs: one worker process per device, each running its slice of every task's trials.
+"""Evaluation in several worker processes: each GPU takes a slice of every task's trials, and each GPU's tasks may
+be shared among several processes.
 
     python -m eval.main --checkpoint runs/svla --suite all --devices 8     # 50 trials -> 7 worlds per GPU
+    python -m eval.main --checkpoint runs/svla --workers-per-device 3     # one GPU, 3 tasks prepared at once
 
 Why processes and not `shard_map` over one jitted program: MJX-warp's batch renderer keeps its render
 context (BVHs, output buffers) as state outside XLA, allocated on one device and sized for one program's
 worlds, so devices sharing it race (seen on fake CPU devices: a few wrong pixels per frame) and a second
 GPU cannot use it. A process per device gives each its own context, model copy and contact buffer; the
-work is embarrassingly parallel. Worker i sees only GPU i (CUDA_VISIBLE_DEVICES), writes
-<out>/workers/<i>/results.jsonl and <key>.npz, and this module merges them per task in trial order.
+work is embarrassingly parallel. Worker (device d, share s) sees only GPU d (CUDA_VISIBLE_DEVICES), runs
+trial slice d of every task in its share (the tasks still to do, dealt round-robin over the shares),
+writes <out>/workers/<index>/results.jsonl and <key>.npz, and this module merges them per task in trial
+order.
+
+Why several processes on one GPU: one task's evaluation is mostly host work on the GPU machine (building the
+scene's render context, tracing and compiling its program: 77 s of compiling against 12 s of rollout for
+50 worlds of LIBERO-Spatial on an H100, docs/BENCHMARKS.md), and a process's tasks run one after the other.
+Processes sharing a GPU prepare their tasks side by side; the GPU interleaves their rollouts. Each holds its
+own copy of the policy's weights on the GPU.
 """
 from __future__ import annotations
 
+import dataclasses
 import os
 import pathlib
 import subprocess
@@ -53,21 +64,48 @@ def worker_dir(out: pathlib.Path, index: int) -> pathlib.Path:
     return out / WORKERS_DIR / str(index)
 
 
-def run_workers(argv: list[str], out: pathlib.Path, count: int) -> int:
-    """Starts `count` workers (`python -m eval.main ARGV --worker i/count`), one per GPU where there are GPUs,
-    relays their output prefixed by the worker, and returns 0 or the first failing worker's exit status."""
+@dataclasses.dataclass(frozen=True)
+class Worker:
+    index: int  # its directory, worker_dir(out, index)
+    device: int  # the visible GPU it runs on, and so its trial slice (split_trials(trials, devices)[device])
+    tasks: tuple[str, ...] | None  # the task keys (eval.report.task_key) it runs; None: all of them
+
+
+def plan_workers(devices: int, per_device: int, todo: list[str]) -> list[Worker]:
+    """`devices` x shares workers, shares = min(per_device, len(todo)): share s of each device runs todo[s::shares].
+    With one share per device, worker i is device i with every task (the directories of earlier runs)."""
+    if per_device < 1:
+        raise ValueError(f"--workers-per-device must be >= 1, got {per_device}")
+    shares = max(1, min(per_device, len(todo)))
+    return [Worker(device * shares + share, device, tuple(todo[share::shares]) if shares > 1 else None)
+            for device in range(devices) for share in range(shares)]
+
+
+def workers_of(workers: list[Worker], key: str) -> list[int]:
+    """The indices of the workers that ran task `key`, in device (so trial) order."""
+    return [w.index for w in sorted(workers, key=lambda w: w.device) if w.tasks is None or key in w.tasks]
+
+
+def run_workers(argv: list[str], out: pathlib.Path, workers: list[Worker]) -> int:
+    """Starts the workers (`python -m eval.main ARGV --worker d/devices [--worker-tasks K,...]`), each on its
+    device's GPU where there are GPUs, relays their output prefixed by the worker, and returns 0 or the first
+    failing worker's exit status."""
     gpus = visible_gpus()
-    if gpus and count > len(gpus):
-        raise ValueError(f"--devices {count}: only {len(gpus)} GPUs are visible ({','.join(gpus)})")
+    devices = len({w.device for w in workers})
+    if gpus and devices > len(gpus):
+        raise ValueError(f"--devices {devices}: only {len(gpus)} GPUs are visible ({','.join(gpus)})")
     processes = []
-    for index in range(count):
+    for worker in workers:
         env = dict(os.environ)
         if gpus:
-            env["CUDA_VISIBLE_DEVICES"] = gpus[index]
-        command = [sys.executable, "-m", "eval.main", *argv, "--worker", f"{index}/{count}",
-                   "--out", str(worker_dir(out, index)), "--no-progress"]
+            env["CUDA_VISIBLE_DEVICES"] = gpus[worker.device]
+        command = [sys.executable, "-m", "eval.main", *argv, "--worker", f"{worker.device}/{devices}",
+                   "--out", str(worker_dir(out, worker.index)), "--no-progress"]
+        if worker.tasks is not None:
+            command += ["--worker-tasks", ",".join(worker.tasks)]
         processes.append(subprocess.Popen(command, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                           text=True, bufsize=1))
+    count = len(workers)
 
     def relay(index, process):
         for line in process.stdout:
@@ -82,12 +120,13 @@ def run_workers(argv: list[str], out: pathlib.Path, count: int) -> int:
     return next((code for code in codes if code != 0), 0)
 
 
-def merge_task(out: pathlib.Path, count: int, key: str) -> tuple[dict, dict]:
-    """The merged result row and picture arrays of task `key` from the workers' outputs (trial order)."""
+def merge_task(out: pathlib.Path, indices: list[int], key: str) -> tuple[dict, dict]:
+    """The merged result row and picture arrays of task `key` from the outputs of the workers `indices` (trial
+    order)."""
     from eval.report import read_results
 
     rows, arrays = [], []
-    for index in range(count):
+    for index in indices:
         directory = worker_dir(out, index)
         done = read_results(directory)
         if key not in done or not (directory / f"{key}.npz").is_file():
@@ -108,7 +147,7 @@ def merge_task(out: pathlib.Path, count: int, key: str) -> tuple[dict, dict]:
     merged["seconds"] = max(row["seconds"] for row in rows)
     merged["compile_seconds"] = max(row["compile_seconds"] for row in rows)
     merged["env_steps_per_s"] = merged["env_steps"] / merged["seconds"]
-    merged["workers"] = count
+    merged["workers"] = len(indices)
     pictures = {"final_frames": np.concatenate([a["final_frames"] for a in arrays]),
                 "success": np.concatenate([a["success"] for a in arrays]),
                 "video": np.concatenate([a["video"] for a in arrays], axis=1)}

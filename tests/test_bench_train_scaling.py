@@ -79,3 +79,24 @@ def test_speedups_are_the_samples_per_second_ratio_of_measured_pairs_only():
     assert out["speedup_jax_vs_torch_full"] == 1.25  # recomputed, not the stale value
     assert out["pipelined_speedup_jax_vs_torch_full"] == 1.5
     assert "speedup_jax_cudnn_vs_torch_full" not in out and "speedup_jax_llm_vs_torch" not in out
+
+
+@pytest.mark.parametrize("tiny", [False, True])
+def test_benchmarked_model_is_the_shipped_config_in_bf16(tiny):
+    # bench.train_step builds its model without ml_collections; it must stay configs/semanticvla.py's
+    import dataclasses
+
+    from svla_jax.config_loader import load_config
+    from svla_jax.models.lora import LoRAConfig
+    from svla_jax.models.policy import SemanticVLAConfig
+
+    shipped = load_config("configs/semanticvla.py" + (":tiny" if tiny else ""))
+    expected = dataclasses.replace(SemanticVLAConfig.from_dict(shipped.model), dtype="bfloat16", attention_impl=None)
+    benchmarked = train_step.model_config(tiny)
+    assert benchmarked == expected
+    assert (benchmarked.lora.backward, benchmarked.lora.separate_gemms) == (LoRAConfig.backward,
+                                                                             LoRAConfig.separate_gemms)
+    lengths = (train_step.TINY_PROMPT_LEN, train_step.TINY_TEXT_LEN) if tiny else (train_step.PROMPT_LEN,
+                                                                                 train_step.TEXT_LEN)
+    assert lengths == (shipped.prompt_len, shipped.text_len)
+    assert train_step.model_config(tiny, lora_backward="autodiff").lora.backward == "autodiff"

@@ -118,6 +118,12 @@ def test_eval_main_runs_and_resumes(run_dir, single_eval, capsys):
     printed = capsys.readouterr().out
     assert "1 of 1 tasks already evaluated" in printed and "success rate" in printed
     assert len((out / "results.jsonl").read_text().splitlines()) == 1
+    assert json.loads((out / "results.jsonl").read_text())["settings"]["trials"] == 3
+    # ... but not with other settings: that would mix two evaluations in one summary
+    other = ARGS[:ARGS.index("--trials")] + ["--trials", "2"] + ARGS[ARGS.index("--trials") + 2:]
+    assert eval_main.main(["--checkpoint", str(run_dir), "--out", str(out)] + other) == 2
+    assert "trials: 3 there, 2 now" in capsys.readouterr().err
+    assert len((out / "results.jsonl").read_text().splitlines()) == 1
 
 
 def test_trials_spread_over_worker_processes_merge_into_one_task_result(run_dir, single_eval, tmp_path):
@@ -139,6 +145,23 @@ def test_trials_spread_over_worker_processes_merge_into_one_task_result(run_dir,
     assert difference.mean() < 0.5 and (difference > 0).mean() < 0.05, (difference.mean(), (difference > 0).mean())
 
 
+def test_tasks_shared_by_processes_on_one_device_give_the_one_process_results(run_dir, single_eval, tmp_path):
+    # --workers-per-device 2: two processes on the one device (here the CPU) take tasks 0 and 1 of the plan,
+    # each with all 3 trials, so task 0 runs the very program of the one-process evaluation
+    out = tmp_path / "shared"
+    tasks = ARGS.index("--tasks") + 1
+    args = ARGS[:tasks] + ["0,1"] + ARGS[tasks + 1:] + ["--workers-per-device", "2"]
+    assert eval_main.main(["--checkpoint", str(run_dir), "--out", str(out)] + args) == 0
+    rows = {row["task_id"]: row for row in map(json.loads, (out / "results.jsonl").read_text().splitlines())}
+    single = json.loads((single_eval / "results.jsonl").read_text())
+    assert sorted(rows) == [0, 1] and all(row["trials"] == 3 and row["workers"] == 1 for row in rows.values())
+    assert rows[0]["success_steps"] == single["success_steps"]
+    assert (out / "workers" / "0" / "spatial_00.npz").is_file() and (out / "workers" / "1" / "spatial_01.npz").is_file()
+    assert not (out / "workers" / "1" / "spatial_00.npz").exists()  # each task ran in one process
+    np.testing.assert_array_equal(iio.imread(single_eval / "spatial_00.png"), iio.imread(out / "spatial_00.png"))
+    assert json.loads((out / "summary.json").read_text())["workers"] == 2
+
+
 @pytest.mark.parametrize("extra,message", [
     (["--suite", "kitchen"], "unknown LIBERO suite 'kitchen'; valid suites"),
     (["--tasks", "11"], "unknown task '11' in LIBERO suite 'spatial'"),
@@ -149,6 +172,7 @@ def test_trials_spread_over_worker_processes_merge_into_one_task_result(run_dir,
     (["--devices", "x"], "--devices 'x': give all or a positive count"),
     (["--constraints-per-world", "0"], "--constraints-per-world must be >= 1, got 0"),
     (["--solver", "fastest"], "--solver must be one of default, fast, safe, got 'fastest'"),
+    (["--workers-per-device", "0"], "--workers-per-device must be >= 1, got 0"),
 ])
 def test_bad_arguments_are_named(run_dir, tmp_path, capsys, extra, message):
     args = ["--checkpoint", str(run_dir), "--out", str(tmp_path / "bad")] + ARGS + extra
