@@ -32,4 +32,13 @@ rm -rf .whl
 split -n "$parts" -a 2 "$work/bundle.tar" "$work/bundle.part."
 n=0
 for part in "$work"/bundle.part.*; do n=$((n + 1)); mkdir -p ".whl/b$n" && mv "$part" ".whl/b$n/"; done
-du -sh .whl/b*
+# EXTRA_TASKS="1 2": more LIBERO-Spatial scene entries for `gpu_run.sh eval`'s EVAL_TASKS, one folder each
+# (.whl/sN/sceneNN: ~38 MB; send with `cp -r .whl/sN/* /root/whl/`; gpu_install.sh restores /root/scene/NN)
+n=0
+for task in ${EXTRA_TASKS:-}; do
+  entry=$(dirname "$scene")/$(printf %02d "$task")
+  [ -f "$entry/model.mjb" ] || { echo "no $entry/model.mjb: python -m svla_jax.sim.build_cache --suite spatial --tasks $task" >&2; exit 2; }
+  n=$((n + 1)); dest=".whl/s$n/scene$(printf %02d "$task")"; mkdir -p "$dest"
+  cp "$entry/meta.json" "$entry/init_states.npy" "$dest/" && xz -9 -T0 -c "$entry/model.mjb" > "$dest/model.mjb.xz"
+done
+du -sh .whl/*

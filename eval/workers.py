@@ -15,7 +15,8 @@ order.
 
 Why several processes on one GPU: one task's evaluation is mostly host work on the GPU machine (building the
 scene's render context, tracing and compiling its program: 77 s of compiling against 12 s of rollout for
-50 worlds of LIBERO-Spatial on an H100, docs/BENCHMARKS.md), and a process's tasks run one after the other.
+50 worlds of LIBERO-Spatial on an H100, and even from the compile cache 82 s for the process against those
+12 s; docs/BENCHMARKS.md), and a process's tasks run one after the other.
 Processes sharing a GPU prepare their tasks side by side; the GPU interleaves their rollouts. Each holds its
 own copy of the policy's weights on the GPU.
 """
