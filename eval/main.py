@@ -144,7 +144,7 @@ def _check_resumable(out: pathlib.Path, rows: list[dict], settings: dict) -> Non
     if differ:
         listed = "; ".join(f"{key}: {old!r} there, {new!r} now" for key, (old, new) in differ.items())
         raise ValueError(f"{out / RESULTS_FILE} holds tasks evaluated with other settings ({listed}); rerun with "
-                         f"those, give another --out, or delete {out / RESULTS_FILE} to start over")
+                         f"those, give another --out, or delete {out} (its results and worker outputs) to start over")
     unchecked = sum("settings" not in row for row in rows)
     if unchecked:
         print(f"warning: {unchecked} finished task(s) in {out / RESULTS_FILE} predate recorded settings; "
