@@ -300,9 +300,10 @@ def main(argv=None):
     args = parser.parse_args(argv)
     packings = {"no": (False,), "yes": (True,), "both": (False, True)}[args.pack_vectors]
     if args.program == "train-step":
+        from bench import train_step as bench_train
+
         records = [train_step_launches(lora_backward=args.lora_backward,
-                                       lora_separate_gemms=None if args.lora_separate_gemms is None
-                                       else args.lora_separate_gemms == "on")]
+                                       lora_separate_gemms=bench_train.on_off(args.lora_separate_gemms))]
     else:
         records = (forward_launches(name, args.batch, packed) for name in args.configs.split(",") for packed in packings)
     for record in records:

@@ -84,6 +84,11 @@ def model_config(tiny: bool, remat: bool = False, attention_impl: str | None = N
                              sequence_multiple=sequence_multiple)
 
 
+def on_off(flag: str | None) -> bool | None:
+    """A --lora-separate-gemms value: 'on' / 'off' -> True / False, not given -> None (LoRAConfig's default)."""
+    return None if flag is None else flag == "on"
+
+
 REFERENCE = {"jax": "torch_full", "jax_llm": "torch"}  # each JAX step -> its like-for-like PyTorch measurement
 JAX_WHICH = tuple(f"{step}{suffix}" for step in REFERENCE for suffix in ("", "_cudnn"))  # XLA's / cuDNN attention
 VALID_WHICH = JAX_WHICH + tuple(REFERENCE.values())
@@ -421,7 +426,7 @@ def main(argv=None) -> int:
             result = bench_jax(args.one, args.batch, args.steps, args.tiny, args.remat, args.devices, args.fsdp,
                                args.flops_only, os.path.join(args.profile, args.one) if args.profile else None,
                                args.sequence_multiple, args.lora_backward,
-                               None if args.lora_separate_gemms is None else args.lora_separate_gemms == "on")
+                               on_off(args.lora_separate_gemms))
         (out / f"{args.one}.json").write_text(json.dumps(result, indent=1))
         print(json.dumps(result), flush=True)
         return 0

@@ -118,7 +118,9 @@ def test_eval_main_runs_and_resumes(run_dir, single_eval, capsys):
     printed = capsys.readouterr().out
     assert "1 of 1 tasks already evaluated" in printed and "success rate" in printed
     assert len((out / "results.jsonl").read_text().splitlines()) == 1
-    assert json.loads((out / "results.jsonl").read_text())["settings"]["trials"] == 3
+    settings = json.loads((out / "results.jsonl").read_text())["settings"]
+    # the resume check resolves the checkpoint without loading it, to what the loaded policy reports
+    assert settings["trials"] == 3 and settings["checkpoint"] == row["checkpoint"]
     # ... but not with other settings: that would mix two evaluations in one summary
     other = ARGS[:ARGS.index("--trials")] + ["--trials", "2"] + ARGS[ARGS.index("--trials") + 2:]
     assert eval_main.main(["--checkpoint", str(run_dir), "--out", str(out)] + other) == 2
