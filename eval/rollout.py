@@ -57,7 +57,11 @@ def make_rollout(env, act: Callable, protocol: Protocol, progress: Callable[[int
     if protocol.max_steps < 1:
         raise ValueError(f"max_steps must be >= 1, got {protocol.max_steps}")
     env.renderer()  # builds the render context (BVHs, textures) outside the trace
-    step_batch = jax.vmap(env.step)
+    # jitted, so that each is traced once although called in two places (the wait and the chunk scans; each
+    # query and the end): a jitted function's trace is reused for the same input types, and XLA inlines the
+    # calls. That took 2 s off the 6 s trace of a short rollout on the CPU (docs/BENCHMARKS.md, "Evaluation").
+    step_batch = jax.jit(jax.vmap(env.step))
+    render = jax.jit(env.render)
     wait_action = jnp.asarray(WAIT_ACTION, jnp.float32)
     video_worlds = min(protocol.video_worlds, env.num_worlds)
 
@@ -73,7 +77,7 @@ def make_rollout(env, act: Callable, protocol: Protocol, progress: Callable[[int
 
         def query(carry, query_index):
             states, success, success_step, final_frames, framed = carry
-            images = env.render(states)  # [W, V, R, R, 3], policy orientation
+            images = render(states)  # [W, V, R, R, 3], policy orientation
             proprio = jax.vmap(env.observe)(states)["proprio"]
             chunk = (act(params, images, proprio) if prepare is None  # [W, K, 7]
                      else act(params, images, proprio, context))
@@ -100,7 +104,7 @@ def make_rollout(env, act: Callable, protocol: Protocol, progress: Callable[[int
                  jnp.zeros((worlds, size, size, 3), jnp.uint8), jnp.zeros(worlds, bool))
         (states, success, success_step, final_frames, framed), video = jax.lax.scan(
             query, carry, jnp.arange(protocol.num_queries))
-        final_frames = jnp.where(framed[:, None, None, None], final_frames, env.render(states)[:, 0])
+        final_frames = jnp.where(framed[:, None, None, None], final_frames, render(states)[:, 0])
         return RolloutOutput(success, success_step, final_frames, video, states.bad_action,
                              env.buffer_overflow(states))
 

@@ -56,10 +56,13 @@ def robosuite_obs(env):
 
 @pytest.fixture(scope="module")
 def full_trace(env):
-    """jit(render) of a renderer that traces every geom at every call (no static background cache)."""
+    """jit(render) of a renderer that traces every geom at every call (no static background cache), given the
+    whole mjx.Model: env.mx lacks the arrays only render contexts read (env.RENDER_ONLY_FIELDS)."""
+    from mujoco import mjx
+
     from svla_jax.sim.render import CameraRenderer
 
-    full = CameraRenderer(env.mj_model, env.mx, 2, SIZE, cache_static=False)
+    full = CameraRenderer(env.mj_model, mjx.put_model(env.mj_model, impl="warp"), 2, SIZE, cache_static=False)
     assert full.cached_cameras == () and full.cache_blocker == "cache_static=False"
     return jax.jit(full.render)
 
@@ -156,7 +159,12 @@ def test_dropped_envs_are_freed_before_the_next_env_or_renderer_is_built():
 def test_static_background_cache_gives_the_full_trace(env, reset, render, full_trace):
     """agentview's static geoms traced once + its moving geoms per call = the full trace, bit for bit, at
     two initial states (after steps that move the arm: test_render_in_scan_follows_the_arm); the wrist
-    camera is traced in full at every call."""
+    camera is traced in full at every call. The full trace has the whole mjx.Model, so the env's emptied
+    texture arrays are checked too."""
+    from svla_jax.sim.env import RENDER_ONLY_FIELDS
+
+    for name in RENDER_ONLY_FIELDS:  # emptied in env.mx, and the scene does have textures to lose
+        assert getattr(env.mx, name).size == 0 < getattr(env.mj_model, name).size, name
     assert env.renderer().cached_cameras == ("agentview",) and env.renderer().cache_blocker is None
     states = reset(jnp.arange(2))
     cached = np.asarray(render(states))

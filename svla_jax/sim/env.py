@@ -80,6 +80,22 @@ JACOBIAN_LAYOUTS = {"dense": mujoco.mjtJacobian.mjJAC_DENSE, "sparse": mujoco.mj
                     "auto": mujoco.mjtJacobian.mjJAC_AUTO}
 
 
+# mjx.Model fields that nothing inside a trace reads: the render contexts take the textures and texture
+# coordinates from the MjModel (render.CameraRenderer), and no physics kernel uses them. MJX keeps an
+# impl='warp' Model's arrays as NumPy and hashes every one at each pytree flatten (its dataclasses'
+# content hash, zlib.crc32), hundreds of times in one traced rollout; these two fields are 87% of
+# LIBERO-Spatial task 0's model bytes (194 of 223 MB). Emptied, the rollout's trace took 6.1 s instead of
+# 14.8 s on the development CPU, with the same outputs bit for bit (docs/BENCHMARKS.md, "Evaluation").
+RENDER_ONLY_FIELDS = ("tex_data", "mesh_texcoord")
+
+
+def without_render_only_fields(mx):
+    """`mx` with each RENDER_ONLY_FIELDS array replaced by an empty one of its dtype and trailing shape."""
+    empty = {name: np.zeros((0,) + getattr(mx, name).shape[1:], getattr(mx, name).dtype)
+             for name in RENDER_ONLY_FIELDS if isinstance(getattr(mx, name, None), np.ndarray)}
+    return mx.replace(**empty)
+
+
 def solver_model(mj_model, solver: str = "default", *, solver_iterations: int | None = None,
                  ls_iterations: int | None = None, tolerance: float | None = None, jacobian: str | None = None):
     """(model, settings): `mj_model`, or a copy of it with the preset / overrides applied to its opt.
@@ -166,7 +182,7 @@ class Env:
         self.mj_model, self.solver = solver_model(scene.mj_model, solver, solver_iterations=solver_iterations,
                                                   ls_iterations=ls_iterations, tolerance=tolerance,
                                                   jacobian=jacobian)
-        self.mx = mjx.put_model(self.mj_model, impl="warp")
+        self.mx = without_render_only_fields(mjx.put_model(self.mj_model, impl="warp"))
         # MJX-warp's own reading of "auto" (sparse above 32 dofs; C MuJoCo's threshold is 60)
         self.solver["sparse"] = bool(self.mx._impl.is_sparse)
         self.substeps = int(self.meta["substeps"])
