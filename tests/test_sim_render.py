@@ -172,6 +172,16 @@ def test_static_background_cache_gives_the_full_trace(env, reset, render, full_t
     assert _mean_abs(cached[0, 0], cached[1, 0]) > 0.5  # the two initial states place the objects apart
 
 
+def test_render_contexts_share_their_textures(env):
+    """The wrist camera's full pass and agentview's moving-geom pass hold the same Warp textures (one copy of
+    the scene's 16, not one per context); their images are checked against a renderer with its own copy
+    (test_static_background_cache_gives_the_full_trace: `full_trace` is built separately)."""
+    renderer = env.renderer()
+    full, moving = (p.context.textures_registry for p in (renderer._full, renderer._moving))
+    assert len(full) == len(moving) == env.mj_model.ntex > 0
+    assert all(a is b for a, b in zip(full, moving))
+
+
 def test_static_background_cache_is_skipped_where_it_would_not_be_exact(env):
     from svla_jax.sim.render import fixed_cameras, static_cache_blocker
 

@@ -26,6 +26,7 @@ batch of `mjx.Data` (leading axis = num_worlds) and must not be vmapped; inside 
 """
 from __future__ import annotations
 
+import contextlib
 import copy
 from typing import NamedTuple, Sequence
 
@@ -86,6 +87,41 @@ def _regrouped(mj_model, static_geoms: np.ndarray):
     model = copy.copy(mj_model)
     model.geom_group[:] = np.where(visual, np.where(static_geoms, _STATIC_GROUP, _MOVING_GROUP), _HIDDEN_GROUP)
     return model
+
+
+@contextlib.contextmanager
+def _shared_textures():
+    """Render contexts created inside share one Warp copy of each texture whose pixels are equal.
+
+    mujoco_warp's create_render_context converts every texture of the model to a float RGBA Warp texture,
+    and a renderer with the static cache creates three contexts of the same scene. Textures are only
+    sampled, never written, so the contexts can hold the same objects: two of every three conversions
+    and copies saved (LIBERO-Spatial task 0 on the CPU: the renderer built in 7.5 s instead of 13 s,
+    with 1.07 GiB less memory). Other mujoco_warp versions, without these private functions, build
+    their own as before.
+    """
+    try:
+        from mujoco.mjx.third_party.mujoco_warp._src import render_util
+        build, pixels_of = render_util.create_warp_texture, render_util.texture_pixels
+    except (ImportError, AttributeError):
+        yield
+        return
+    made = {}  # tex_id -> [(pixels, warp texture)]
+
+    def shared(mjm, tex_id):
+        pixels = pixels_of(mjm, tex_id)
+        for known, texture in made.get(int(tex_id), []):
+            if known.shape == pixels.shape and np.array_equal(known, pixels):
+                return texture
+        texture = build(mjm, tex_id)
+        made.setdefault(int(tex_id), []).append((pixels, texture))
+        return texture
+
+    render_util.create_warp_texture = shared
+    try:
+        yield
+    finally:
+        render_util.create_warp_texture = build
 
 
 def _prebuild_render_kernel(warp_context, mj_model) -> None:
@@ -163,14 +199,16 @@ class CameraRenderer:
         self.cached_cameras = tuple(fixed) if self.cache_blocker is None else ()
         traced = tuple(c for c in self.cameras if c not in self.cached_cameras)
 
-        self._full = (self._make_pass(mj_model, traced, VISUAL_GEOM_GROUPS, self.num_worlds, depth=False)
-                      if traced else None)
-        self._moving = self._background = None
+        with _shared_textures():
+            self._full = (self._make_pass(mj_model, traced, VISUAL_GEOM_GROUPS, self.num_worlds, depth=False)
+                          if traced else None)
+            self._moving = self._background = None
+            if self.cached_cameras:
+                model = _regrouped(mj_model, static_geoms)
+                self._moving = self._make_pass(model, self.cached_cameras, (_MOVING_GROUP,), self.num_worlds,
+                                               depth=True)
+                background = self._make_pass(model, self.cached_cameras, (_STATIC_GROUP,), 1, depth=True)
         if self.cached_cameras:
-            model = _regrouped(mj_model, static_geoms)
-            self._moving = self._make_pass(model, self.cached_cameras, (_MOVING_GROUP,), self.num_worlds,
-                                           depth=True)
-            background = self._make_pass(model, self.cached_cameras, (_STATIC_GROUP,), 1, depth=True)
             self._background = self._trace_background(mj_model, background)
 
     def _make_pass(self, mj_model, cameras, groups, num_worlds: int, depth: bool) -> _Pass:
