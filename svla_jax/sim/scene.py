@@ -9,9 +9,11 @@ the controller state after LIBERO's reset, camera ids and the compiled BDDL goal
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import json
 import os
 import pathlib
+import warnings
 
 import numpy as np
 
@@ -134,19 +136,56 @@ def build_scene(suite: str, task_id: int, cache_dir=None) -> pathlib.Path:
     return out
 
 
+class SceneCacheError(ValueError):
+    """A file of a scene cache entry cannot be read (a truncated copy, a disk error); says how to rebuild it."""
+
+    def __init__(self, file: pathlib.Path, error: Exception):
+        self.file, self.reason = file, f"{type(error).__name__}: {error}"
+        entry = file.parent
+        rebuild = (f"`python -m svla_jax.sim.build_cache --suite {entry.parent.name} --tasks {int(entry.name)} "
+                   f"--cache-dir {entry.parent.parent}`" if entry.name.isdigit()
+                   else "`python -m svla_jax.sim.build_cache`")
+        super().__init__(f"scene cache file {file} cannot be read ({self.reason}); rebuild the entry with "
+                         f"{rebuild} (needs LIBERO), or copy a good entry over {entry}")
+
+
 def load_scene(suite: str, task_id: int | str, cache_dir=None, build_if_missing: bool = True) -> Scene:
-    """The cached scene of a task, building it first if absent or stale (building needs LIBERO)."""
+    """The cached scene of a task, building it first if absent or stale (building needs LIBERO).
+
+    An entry that cannot be read is rebuilt where LIBERO is installed and build_if_missing is set (with a
+    warning); otherwise SceneCacheError names the file and the remedy."""
     task = get_task(suite, task_id, cache_dir)
     path = task_dir(cache_dir or default_cache_dir(), task.suite, task.task_id)
-    meta_path = path / "meta.json"
-    meta = json.loads(meta_path.read_text()) if meta_path.is_file() else None
-    if meta is None or meta.get("cache_version") != CACHE_VERSION:
+    try:
+        meta = read_meta(path) if (path / "meta.json").is_file() else None
+        if meta is not None and meta.get("cache_version") == CACHE_VERSION:
+            return Scene(task=task, mj_model=_read_model(path), init_states=_read_init_states(path), meta=meta)
+    except SceneCacheError as error:
+        if not (build_if_missing and importlib.util.find_spec("libero") is not None):
+            raise
+        warnings.warn(f"scene cache file {error.file} cannot be read ({error.reason}); rebuilding its entry "
+                      "from LIBERO", stacklevel=2)
+    else:
         if not build_if_missing:
             raise FileNotFoundError(f"no current scene cache at {path}; run "
                                     f"`python -m svla_jax.sim.build_cache --suite {task.suite}`")
-        build_scene(task.suite, task.task_id, cache_dir)
-        meta = json.loads(meta_path.read_text())
-    return Scene(task=task, mj_model=_read_model(path), init_states=np.load(path / "init_states.npy"), meta=meta)
+    build_scene(task.suite, task.task_id, cache_dir)
+    return Scene(task=task, mj_model=_read_model(path), init_states=_read_init_states(path), meta=read_meta(path))
+
+
+def read_meta(path: pathlib.Path) -> dict:
+    """meta.json of the cache entry directory `path`; SceneCacheError if it cannot be read."""
+    try:
+        return json.loads((path / "meta.json").read_text())
+    except (OSError, ValueError) as error:  # json.JSONDecodeError is a ValueError
+        raise SceneCacheError(path / "meta.json", error) from error
+
+
+def _read_init_states(path: pathlib.Path) -> np.ndarray:
+    try:
+        return np.load(path / "init_states.npy")
+    except (OSError, ValueError, EOFError) as error:
+        raise SceneCacheError(path / "init_states.npy", error) from error
 
 
 def _read_model(path: pathlib.Path):
@@ -156,10 +195,16 @@ def _read_model(path: pathlib.Path):
     import mujoco
 
     if (path / "model.mjb").is_file():
-        return mujoco.MjModel.from_binary_path(str(path / "model.mjb"))
+        try:
+            return mujoco.MjModel.from_binary_path(str(path / "model.mjb"))
+        except ValueError as error:  # mujoco: "mj_loadModel: failed to load from mjb"
+            raise SceneCacheError(path / "model.mjb", error) from error
     if (path / "model.mjb.xz").is_file():
-        raw = lzma.decompress((path / "model.mjb.xz").read_bytes())
-        return mujoco.MjModel.from_binary_path("model.mjb", {"model.mjb": raw})
+        try:
+            raw = lzma.decompress((path / "model.mjb.xz").read_bytes())
+            return mujoco.MjModel.from_binary_path("model.mjb", {"model.mjb": raw})
+        except (lzma.LZMAError, ValueError) as error:
+            raise SceneCacheError(path / "model.mjb.xz", error) from error
     raise FileNotFoundError(f"{path} has neither model.mjb nor model.mjb.xz")
 
 
@@ -174,10 +219,10 @@ def load_scene_dir(path) -> Scene:
     if not meta_path.is_file():
         raise FileNotFoundError(f"{meta_path} missing: {path} is not a scene cache entry "
                                 "(build one with `python -m svla_jax.sim.build_cache`)")
-    meta = json.loads(meta_path.read_text())
+    meta = read_meta(path)
     if meta.get("cache_version") != CACHE_VERSION:
         raise ValueError(f"{path}: cache_version {meta.get('cache_version')}, this code reads {CACHE_VERSION}; rebuild it")
     mj_model = _read_model(path)
     task = TaskInfo(suite=meta["suite"], task_id=meta["task_id"], name=meta["task_name"],
                     language=meta["language"], bddl_path="", init_states_path="")
-    return Scene(task=task, mj_model=mj_model, init_states=np.load(path / "init_states.npy"), meta=meta)
+    return Scene(task=task, mj_model=mj_model, init_states=_read_init_states(path), meta=meta)

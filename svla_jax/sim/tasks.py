@@ -15,7 +15,6 @@ import contextlib
 import dataclasses
 import functools
 import io
-import json
 import pathlib
 
 SUITES = {"spatial": "libero_spatial", "object": "libero_object", "goal": "libero_goal", "10": "libero_10"}
@@ -61,12 +60,12 @@ def suite_tasks(suite: str, cache_dir=None) -> tuple[TaskInfo, ...]:
 
 
 def _cached_tasks(short: str, cache_dir=None) -> tuple[TaskInfo, ...]:
-    from svla_jax.sim.scene import default_cache_dir  # scene imports this module
+    from svla_jax.sim.scene import default_cache_dir, read_meta  # scene imports this module
 
     root = pathlib.Path(cache_dir or default_cache_dir()) / short
     tasks = []
     for meta_path in sorted(root.glob("[0-9][0-9]/meta.json")):
-        meta = json.loads(meta_path.read_text())
+        meta = read_meta(meta_path.parent)
         tasks.append(TaskInfo(suite=short, task_id=int(meta["task_id"]), name=meta["task_name"],
                               language=meta["language"], bddl_path="", init_states_path=""))
     if not tasks:
