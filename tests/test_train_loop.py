@@ -263,6 +263,20 @@ def test_cli_reports_a_bad_config_key(tmp_path, capsys):
     assert "Traceback" not in err
 
 
+def test_cli_reports_a_missing_dataset_and_a_missing_init_from(tmp_path, capsys):
+    """Input errors found once training starts end with `error: ...` and exit 2, not a traceback."""
+    from train import main
+
+    base = ["--config", config_path("semanticvla"), "--workdir", str(tmp_path / "run")]
+    code = main.main(base + [f"--config.data.data_dir={tmp_path / 'nodata'}", "--no_progress"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.startswith("error: data directory ") and "set data.data_dir" in err, err
+    assert "Traceback" not in err
+    setup = loop.build(load_config(config_path("semanticvla")), sharding_mesh())
+    with pytest.raises(loop.InitFromError, match=r"config.init_from=.*noport: .* is not a ported checkpoint"):
+        loop.load_init_from(str(tmp_path / "noport"), setup, setup.init(jax.random.PRNGKey(0)))
+
+
 def test_init_from_a_ported_checkpoint(tmp_path):
     from svla_jax.port.checkpoint import save_ported
 

@@ -114,14 +114,21 @@ def data_config(config):
     return DataConfig.from_mapping(values)
 
 
+class InitFromError(ValueError):
+    """config.init_from names no usable `svla_jax.port` checkpoint: missing, or not one for this model."""
+
+
 def load_init_from(directory: str, setup: Setup, state: TrainState) -> TrainState:
     """Overlays a `svla_jax.port` checkpoint onto a fresh state (trainable leaves cast to fp32)."""
     from svla_jax.port import load_ported, merge_into
 
-    ported, meta = load_ported(directory)
     abstract = merge_params(setup.abstract_state.trainable, setup.abstract_state.frozen)
-    merged = traverse_util.flatten_dict(merge_into(abstract, ported, lora_scale=(
-        setup.model_config.lora.scale if setup.model_config.lora.enabled else None), meta=meta))
+    try:
+        ported, meta = load_ported(directory)
+        merged = traverse_util.flatten_dict(merge_into(abstract, ported, lora_scale=(
+            setup.model_config.lora.scale if setup.model_config.lora.enabled else None), meta=meta))
+    except (FileNotFoundError, ValueError) as error:  # load_ported / merge_into name the problem
+        raise InitFromError(f"config.init_from={directory}: {error}") from error
     halves = {"trainable": traverse_util.flatten_dict(state.trainable), "frozen": traverse_util.flatten_dict(state.frozen)}
     target_shardings = {"trainable": traverse_util.flatten_dict(setup.shardings.trainable),
                         "frozen": traverse_util.flatten_dict(setup.shardings.frozen)}
@@ -134,7 +141,7 @@ def load_init_from(directory: str, setup: Setup, state: TrainState) -> TrainStat
         halves[half][path] = jax.device_put(value.astype(dtype), target_shardings[half][path])
         replaced += 1
     if replaced == 0:
-        raise ValueError(f"{directory} ({meta.get('format')}) replaced no parameter of the model")
+        raise InitFromError(f"config.init_from={directory} ({meta.get('format')}) replaced no parameter of the model")
     return state.replace(trainable=traverse_util.unflatten_dict(halves["trainable"]),
                          frozen=traverse_util.unflatten_dict(halves["frozen"]))
 

@@ -10,7 +10,7 @@ by `python -m svla_jax.port`. Multi-host: give the three process flags on every 
 under SLURM / Open MPI / a TPU pod (detected from the environment). SIGTERM (preemption) or Ctrl-C
 stops the run after the step in flight and saves a checkpoint of it; a second Ctrl-C quits at once.
 Exit status 0 on success, 1 when the loss became NaN / inf (the message names the step), 2 on a usage
-error, 128 + the signal number (143 SIGTERM, 130 SIGINT) when a signal stopped the run.
+error (a bad config, a missing or malformed dataset, an unusable init_from), 128 + the signal number (143 SIGTERM, 130 SIGINT) when a signal stopped the run.
 
 Examples:
     python -m train.main --config configs/semanticvla.py --workdir runs/svla \\
@@ -53,13 +53,17 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
-    from train.loop import NonFiniteLossError, train
+    from svla_jax.data.errors import DataError
+    from train.loop import InitFromError, NonFiniteLossError, train
 
     try:
         result = train(config, args.workdir, progress=not args.no_progress)
     except NonFiniteLossError as error:
         print(f"error: {error}", file=sys.stderr, flush=True)
         return 1
+    except (DataError, InitFromError) as error:  # the message names the bad value and the fix
+        print(f"error: {error}", file=sys.stderr, flush=True)
+        return 2
     except KeyboardInterrupt:  # the second Ctrl-C: the step in flight was not saved
         print(f"interrupted: the latest checkpoint in {args.workdir}/checkpoints is kept; rerun the same "
               f"command to resume from it", file=sys.stderr, flush=True)
