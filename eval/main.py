@@ -83,7 +83,8 @@ def _task_ids(suite: str, spec: str, cache_dir=None) -> list[int]:
 
     if spec == "all":  # LIBERO's ten, or without LIBERO the cached ones (svla_jax.sim.tasks)
         return [task.task_id for task in suite_tasks(suite, cache_dir)]
-    return [get_task(suite, item.strip(), cache_dir).task_id for item in spec.split(",") if item.strip()]
+    ids = [get_task(suite, item.strip(), cache_dir).task_id for item in spec.split(",") if item.strip()]
+    return list(dict.fromkeys(ids))  # a task named twice (by id and by name, say) is evaluated once
 
 
 class _QueryBar:
@@ -191,9 +192,10 @@ def main(argv: list[str] | None = None) -> int:
             raise ValueError(f"--solver must be one of {', '.join(SOLVER_PRESETS)}, got {args.solver!r}")
         if args.trials < 1:
             raise ValueError(f"--trials must be >= 1, got {args.trials}")
-        for flag in ("contacts_per_world", "constraints_per_world"):
-            if getattr(args, flag) is not None and getattr(args, flag) < 1:
-                raise ValueError(f"--{flag.replace('_', '-')} must be >= 1, got {getattr(args, flag)}")
+        for flag, least in (("contacts_per_world", 1), ("constraints_per_world", 1), ("max_steps", 1),
+                            ("exec_steps", 1), ("wait_steps", 0), ("image_size", 1), ("video_trials", 0)):
+            if getattr(args, flag) is not None and getattr(args, flag) < least:
+                raise ValueError(f"--{flag.replace('_', '-')} must be >= {least}, got {getattr(args, flag)}")
         if not pathlib.Path(args.checkpoint).exists():
             raise ValueError(f"checkpoint {pathlib.Path(args.checkpoint).absolute()} does not exist; give a training "
                              f"workdir, a <workdir>/checkpoints/<step> directory, or a `python -m svla_jax.port` output")

@@ -175,11 +175,20 @@ def test_tasks_shared_by_processes_on_one_device_give_the_one_process_results(ru
     (["--constraints-per-world", "0"], "--constraints-per-world must be >= 1, got 0"),
     (["--solver", "fastest"], "--solver must be one of default, fast, safe, got 'fastest'"),
     (["--workers-per-device", "0"], "--workers-per-device must be >= 1, got 0"),
+    (["--max-steps", "0"], "--max-steps must be >= 1, got 0"),  # 0 once meant the protocol's 220
+    (["--wait-steps", "-1"], "--wait-steps must be >= 0, got -1"),
 ])
 def test_bad_arguments_are_named(run_dir, tmp_path, capsys, extra, message):
     args = ["--checkpoint", str(run_dir), "--out", str(tmp_path / "bad")] + ARGS + extra
     assert eval_main.main(args) == 2
     assert message in capsys.readouterr().err
+
+
+def test_a_task_named_twice_is_evaluated_once():
+    from svla_jax.sim import list_tasks
+
+    name = list_tasks("spatial")[1]
+    assert eval_main._task_ids("spatial", f"0, 1,0,{name}") == [0, 1]
 
 
 def test_missing_or_weights_only_checkpoints_are_explained(tmp_path, capsys):
