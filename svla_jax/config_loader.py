@@ -15,7 +15,8 @@ import ml_collections
 
 
 class ConfigError(ValueError):
-    pass
+    """A config file, key or value that cannot be used; the message names it and, where there is one, the fix.
+    Also raised for values checked where they are used (svla_jax.optim, svla_jax.sharding, train.step)."""
 
 
 def load_config(spec: str, overrides: Iterable[str] = ()) -> ml_collections.ConfigDict:

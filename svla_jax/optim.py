@@ -18,6 +18,8 @@ from typing import Any, Mapping
 
 import optax
 
+from svla_jax.config_loader import ConfigError
+
 
 def _get(train: Mapping[str, Any] | Any, name: str, default=None):
     value = train.get(name, default) if hasattr(train, "get") else getattr(train, name, default)
@@ -30,9 +32,9 @@ def learning_rate_schedule(train) -> optax.Schedule:
     decay = int(_get(train, "decay_steps"))
     final = float(_get(train, "final_learning_rate", 0.0))
     if peak <= 0:
-        raise ValueError(f"train.learning_rate must be > 0, got {peak}")
+        raise ConfigError(f"train.learning_rate must be > 0, got {peak}")
     if warmup < 0 or decay <= warmup:
-        raise ValueError(f"train.decay_steps ({decay}) must exceed train.warmup_steps ({warmup}) >= 0: the cosine "
+        raise ConfigError(f"train.decay_steps ({decay}) must exceed train.warmup_steps ({warmup}) >= 0: the cosine "
                          f"runs from the end of the warm-up to decay_steps")
     return optax.warmup_cosine_decay_schedule(init_value=0.0, peak_value=peak, warmup_steps=warmup,
                                               decay_steps=decay, end_value=final)
@@ -45,5 +47,5 @@ def make_optimizer(train) -> optax.GradientTransformation:
                         weight_decay=float(_get(train, "weight_decay", 0.0)))
     clip = float(_get(train, "grad_clip", 0.0))
     if clip < 0:
-        raise ValueError(f"train.grad_clip must be >= 0 (0 disables clipping), got {clip}")
+        raise ConfigError(f"train.grad_clip must be >= 0 (0 disables clipping), got {clip}")
     return optax.chain(optax.clip_by_global_norm(clip), adamw) if clip > 0 else adamw

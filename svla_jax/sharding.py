@@ -21,6 +21,8 @@ import jax
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from svla_jax.config_loader import ConfigError
+
 AXES = ("data", "fsdp")
 DEFAULT_MIN_FSDP_SIZE = 2**18
 AUTO = (jax.sharding.AxisType.Auto,) * 2  # shardings of intermediates left to XLA
@@ -37,18 +39,18 @@ def mesh_shape(mesh_config, num_devices: int) -> tuple[int, int]:
     """(data, fsdp) sizes for `num_devices`, resolving one -1; an error names the sizes that do not fit."""
     data, fsdp = int(_get(mesh_config, "data", -1)), int(_get(mesh_config, "fsdp", 1))
     if data == -1 and fsdp == -1:
-        raise ValueError("mesh.data and mesh.fsdp are both -1; set at least one of them to a size")
+        raise ConfigError("mesh.data and mesh.fsdp are both -1; set at least one of them to a size")
     for name, size in (("data", data), ("fsdp", fsdp)):
         if size == 0 or size < -1:
-            raise ValueError(f"mesh.{name} = {size}; use a positive size or -1 (all remaining devices)")
+            raise ConfigError(f"mesh.{name} = {size}; use a positive size or -1 (all remaining devices)")
     if data == -1 or fsdp == -1:
         known = fsdp if data == -1 else data
         if num_devices % known:
-            raise ValueError(f"{num_devices} devices do not split into mesh axes of size {known}; "
+            raise ConfigError(f"{num_devices} devices do not split into mesh axes of size {known}; "
                              f"set mesh.data * mesh.fsdp to a divisor of {num_devices}")
         data, fsdp = (num_devices // known, fsdp) if data == -1 else (data, num_devices // known)
     if data * fsdp > num_devices:
-        raise ValueError(f"mesh.data * mesh.fsdp = {data} * {fsdp} = {data * fsdp} exceeds the {num_devices} devices; "
+        raise ConfigError(f"mesh.data * mesh.fsdp = {data} * {fsdp} = {data * fsdp} exceeds the {num_devices} devices; "
                          f"shrink them or use -1 for one axis")
     return data, fsdp
 

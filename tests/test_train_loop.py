@@ -261,6 +261,10 @@ def test_cli_reports_a_bad_config_key(tmp_path, capsys):
     err = capsys.readouterr().err
     assert code == 2 and err.startswith("error: ") and "valid variants: ['', 'tiny']" in err
     assert "Traceback" not in err
+    # values checked where they are used (the mesh, the optimizer) are config errors too
+    code = main.main(["--config", config_path("semanticvla"), "--workdir", str(tmp_path), "--config.mesh.fsdp=3"])
+    err = capsys.readouterr().err
+    assert code == 2 and err.startswith("error: ") and "do not split into mesh axes of size 3" in err, err
 
 
 def test_cli_reports_a_missing_dataset_and_a_missing_init_from(tmp_path, capsys):

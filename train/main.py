@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     except NonFiniteLossError as error:
         print(f"error: {error}", file=sys.stderr, flush=True)
         return 1
-    except (DataError, InitFromError) as error:  # the message names the bad value and the fix
+    except (ConfigError, DataError, InitFromError) as error:  # the message names the bad value and the fix
         print(f"error: {error}", file=sys.stderr, flush=True)
         return 2
     except KeyboardInterrupt:  # the second Ctrl-C: the step in flight was not saved

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from svla_jax.config_loader import ConfigError
 from svla_jax.models.policy import SemanticVLA, loss_fn
 from svla_jax.sharding import batch_sharding, replicated
 from train.state import TrainState, merge_params
@@ -45,7 +46,7 @@ def make_train_step(model: SemanticVLA, optimizer: optax.GradientTransformation,
     """train_step(state, batch, rng) -> (state, metrics). With `axis_name` (inside pmap / shard_map) the
     loss and gradients are averaged over that axis, each device holding an equal share of the batch."""
     if accum_steps < 1:
-        raise ValueError(f"train.accum_steps must be >= 1, got {accum_steps}")
+        raise ConfigError(f"train.accum_steps must be >= 1, got {accum_steps}")
 
     def train_step(state: TrainState, batch: dict, rng: jax.Array) -> tuple[TrainState, Metrics]:
         rng = jax.random.fold_in(rng, state.step)
