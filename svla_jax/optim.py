@@ -35,7 +35,7 @@ def learning_rate_schedule(train) -> optax.Schedule:
         raise ConfigError(f"train.learning_rate must be > 0, got {peak}")
     if warmup < 0 or decay <= warmup:
         raise ConfigError(f"train.decay_steps ({decay}) must exceed train.warmup_steps ({warmup}) >= 0: the cosine "
-                         f"runs from the end of the warm-up to decay_steps")
+                          f"runs from the end of the warm-up to decay_steps")
     return optax.warmup_cosine_decay_schedule(init_value=0.0, peak_value=peak, warmup_steps=warmup,
                                               decay_steps=decay, end_value=final)
 

@@ -47,11 +47,11 @@ def mesh_shape(mesh_config, num_devices: int) -> tuple[int, int]:
         known = fsdp if data == -1 else data
         if num_devices % known:
             raise ConfigError(f"{num_devices} devices do not split into mesh axes of size {known}; "
-                             f"set mesh.data * mesh.fsdp to a divisor of {num_devices}")
+                              f"set mesh.data * mesh.fsdp to a divisor of {num_devices}")
         data, fsdp = (num_devices // known, fsdp) if data == -1 else (data, num_devices // known)
     if data * fsdp > num_devices:
         raise ConfigError(f"mesh.data * mesh.fsdp = {data} * {fsdp} = {data * fsdp} exceeds the {num_devices} devices; "
-                         f"shrink them or use -1 for one axis")
+                          f"shrink them or use -1 for one axis")
     return data, fsdp
 
 
