@@ -10,7 +10,8 @@ by `python -m svla_jax.port`. Multi-host: give the three process flags on every 
 under SLURM / Open MPI / a TPU pod (detected from the environment). SIGTERM (preemption) or Ctrl-C
 stops the run after the step in flight and saves a checkpoint of it; a second Ctrl-C quits at once.
 Exit status 0 on success, 1 when the loss became NaN / inf (the message names the step), 2 on a usage
-error (a bad config, a missing or malformed dataset, an unusable init_from), 128 + the signal number (143 SIGTERM, 130 SIGINT) when a signal stopped the run.
+error (a bad config, a missing or malformed dataset, an unusable init_from), 128 + the signal number
+(143 SIGTERM, 130 SIGINT) when a signal stopped the run.
 
 Examples:
     python -m train.main --config configs/semanticvla.py --workdir runs/svla \\
