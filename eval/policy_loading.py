@@ -87,8 +87,10 @@ def _restore_params(directory: pathlib.Path) -> dict:
         target = jax.tree.map(lambda m: jax.ShapeDtypeStruct(tuple(m.shape), m.dtype, sharding=device), tree)
         return checkpointer.restore(directory, target)
     except Exception as error:  # noqa: BLE001  (a truncated or foreign directory: name it)
-        raise PolicyLoadError(f"cannot restore the params in {directory}: {type(error).__name__}: "
-                              f"{str(error).splitlines()[0][:400]}") from error
+        # TensorStore appends its whole spec (kilobytes, one line) to the reason: keep the reason only
+        reason = str(error).splitlines()[0].split(" See full TensorStore details")[0][:400]
+        raise PolicyLoadError(f"cannot restore the params in {directory} (truncated or corrupt?): "
+                              f"{type(error).__name__}: {reason}") from error
 
 
 def _config_from_json(path: pathlib.Path) -> ml_collections.ConfigDict:
@@ -114,7 +116,15 @@ def load_policy(checkpoint: str | pathlib.Path, *, config: str | None = None, as
         cfg = load_config(config) if config else _config_from_json(step_dir / "assets" / "config.json")
         for override in overrides:
             apply_override(cfg, override)
-        params = _restore_params(step_dir / "params")
+        try:
+            params = _restore_params(step_dir / "params")
+        except PolicyLoadError as error:
+            others = sorted((int(p.name) for p in step_dir.parent.iterdir()
+                             if p.name.isdigit() and p != step_dir and (p / "params").is_dir()), reverse=True)
+            if not others:
+                raise
+            raise PolicyLoadError(f"{error}; other steps there: {others} (evaluate one with --checkpoint "
+                                  f"{step_dir.parent}/<step>)") from error
         source, step = str(step_dir), int(step_dir.name) if step_dir.name.isdigit() else None
     elif (path / "port_config.json").is_file():
         if not config or not assets:

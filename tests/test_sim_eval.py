@@ -259,8 +259,13 @@ def test_a_corrupt_checkpoint_is_named(run_dir, tmp_path, capsys):
 
     step = tmp_path / "run" / "checkpoints" / "2"
     shutil.copytree(run_dir / "checkpoints" / "2", step)
+    shutil.copytree(run_dir / "checkpoints" / "2", step.parent / "0")  # an older, intact step
     for path in (step / "params").rglob("*"):
         if path.is_file() and path.name != "_METADATA":
             path.write_bytes(b"")  # truncated array data
     assert eval_main.main(["--checkpoint", str(tmp_path / "run")] + ARGS) == 2
-    assert f"cannot restore the params in {step / 'params'}" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert f"cannot restore the params in {step / 'params'} (truncated or corrupt?)" in err, err
+    assert f"other steps there: [0] (evaluate one with --checkpoint {step.parent}/<step>)" in err
+    line = next(line for line in err.splitlines() if line.startswith("error: "))
+    assert "TensorStore details" not in line and len(line) < 1200  # the reason, not TensorStore's spec
