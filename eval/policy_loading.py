@@ -49,13 +49,18 @@ class LoadedPolicy:
     step: int | None  # the training step, for a training checkpoint
 
 
+def _steps(root: pathlib.Path) -> list[int]:
+    """The checkpoint steps under `root` (directories named by their step, holding params/), latest first."""
+    return sorted((int(p.name) for p in root.iterdir() if p.name.isdigit() and (p / "params").is_dir()),
+                  reverse=True) if root.is_dir() else []
+
+
 def _step_dir(path: pathlib.Path) -> pathlib.Path | None:
     """The checkpoint step directory that `path` names (a workdir: its latest readable step), or None."""
     if (path / "params").is_dir() and (path / "assets").is_dir():
         return path
     root = path / "checkpoints" if (path / "checkpoints").is_dir() else path
-    steps = sorted((int(p.name) for p in root.iterdir() if p.name.isdigit() and (p / "params").is_dir()),
-                   reverse=True) if root.is_dir() else []
+    steps = _steps(root)
     return root / str(steps[0]) if steps else None
 
 
@@ -119,8 +124,7 @@ def load_policy(checkpoint: str | pathlib.Path, *, config: str | None = None, as
         try:
             params = _restore_params(step_dir / "params")
         except PolicyLoadError as error:
-            others = sorted((int(p.name) for p in step_dir.parent.iterdir()
-                             if p.name.isdigit() and p != step_dir and (p / "params").is_dir()), reverse=True)
+            others = [s for s in _steps(step_dir.parent) if not (step_dir.name.isdigit() and s == int(step_dir.name))]
             if not others:
                 raise
             raise PolicyLoadError(f"{error}; other steps there: {others} (evaluate one with --checkpoint "
