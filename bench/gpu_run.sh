@@ -106,7 +106,14 @@ case "$part" in
         cublas-skiptemp) update_mode=$(accepted_update_mode SKIP_TEMP) ;;
         cublas-capture) update_mode=$(accepted_update_mode CAPTURE_CMD_NEVER_UPDATE) ;;
       esac
-      case "$mode" in cublas-*)
+      # (cublas-concurrent: the CUDA graph built as a DAG of the commands' buffer dependencies,
+      # --xla_gpu_command_buffer_scheduling_mode=CONCURRENT, instead of XLA's default LHS order, which
+      # serialises independent kernels: the DINOv2 and SigLIP towers' blocks between two fusion points
+      # could then run side by side)
+      # (for the timed forward's compile alone: as a process-wide XLA_FLAGS the encoder's program asked for 39 GiB
+      # more and ran out of memory on an 80 GB H100)
+      forward_options=""; [ "$mode" = cublas-concurrent ] && forward_options=xla_gpu_command_buffer_scheduling_mode=CONCURRENT
+      case "$mode" in cublas-concurrent) ;; cublas-*)
         if [ -z "$update_mode" ]; then echo "latency-probe $mode skipped: this jaxlib has no such update mode" >> "$OUT/status.txt"; continue; fi
         flags="$flags --xla_gpu_command_buffer_update_mode=$update_mode" ;;
       esac
@@ -119,7 +126,7 @@ case "$part" in
         > /dev/null 2>&1 || echo "dispatch_cost $mode failed" >> "$OUT/status.txt"
       env $vlog XLA_FLAGS="$flags" timeout 200 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn \
         --batches 1 --runs 50 --projections "${PROBE_PROJECTIONS:-separate,fused}" --pack-vectors "${PROBE_PACK:-no}" \
-        ${PROBE_CACHE:+--cache-instruction} --profile "/root/prof_$mode" \
+        ${PROBE_CACHE:+--cache-instruction} ${forward_options:+--forward-xla-options $forward_options} --profile "/root/prof_$mode" \
         --out "$OUT/latency_probe.jsonl" > "$OUT/latency_$mode.log" 2>&1
       echo "latency-probe $mode exit $?" >> "$OUT/status.txt"
       flat_trace "/root/prof_$mode/semanticvla_b1" "$OUT/semanticvla_b1_cmdbuf_$mode.xplane.pb"

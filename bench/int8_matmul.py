@@ -1,5 +1,6 @@
 """Weight-only int8 GEMMs at the LLM's batch-1 shapes: bf16 (XLA), int8 widened by XLA, int8 in the
-Pallas kernel (svla_jax/models/int8_matmul.py) over a few tilings. One JSON line per (shape, variant):
+Pallas kernel (svla_jax/models/int8_matmul.py) over a few tilings, and with --mgpu-configs the Mosaic GPU
+kernel (bench/int8_matmul_mgpu.py, Hopper). One JSON line per (shape, variant):
 
     python -m bench.int8_matmul [--rows 128] [--out int8_matmul.jsonl]
 
@@ -49,6 +50,10 @@ def main(argv=None) -> int:
     parser.add_argument("--tilings", default=DEFAULT_TILINGS,
                         help="Pallas tilings block_m x block_n x block_k[xwarps[xstages[xsplit_k]]]; 'auto' = "
                         "default_tiling")
+    parser.add_argument("--mgpu-configs", default="",
+                        help="comma-separated int8_matmul_mgpu configs (e.g. m128n128k64s4wgm,m64n64k128s4wgnsk2): "
+                        "the Mosaic GPU kernel (Hopper), weights stored [N, K]; 'default' = default_config")
+    parser.add_argument("--no-pallas", action="store_true", help="skip the Triton (Pallas) int8 tilings")
     parser.add_argument("--out")
     args = parser.parse_args(argv)
 
@@ -112,7 +117,26 @@ def main(argv=None) -> int:
         one = lambda impl, tiling=None: jax.jit(lambda a, b, c: int8_matmul(a, b, c, impl, tiling))(x, w8, scale)
         us = timed(chain(lambda a, b, c: int8_matmul(a, b, c, "xla")), x, w8, scale)
         record("int8 xla", us, w8.size, one("xla"))
-        for spec in args.tilings.split(","):
+        if args.mgpu_configs:
+            from bench.int8_matmul_mgpu import MgpuConfig, check_shapes, default_config, mgpu_int8_matmul
+
+            w8_t = jnp.asarray(w8.T)  # the kernel's layout, made once (quantize.transpose_int8 does it at deploy)
+            num_sms = jax.devices()[0].core_count
+            for spec in args.mgpu_configs.split(","):
+                config = default_config(args.rows, k, n) if spec == "default" else MgpuConfig.parse(spec)
+                problem = check_shapes(-(-args.rows // config.cta_n) * config.cta_n, k, n, config)
+                if problem:
+                    emit(dict(base, variant="int8 mgpu", config=config.name(), error=problem))
+                    continue
+                fn = lambda a, b, c, cfg=config: mgpu_int8_matmul(a, b, c, cfg, num_sms)
+                try:
+                    us = timed(chain(fn), x, w8_t, scale)
+                    record("int8 mgpu", us, w8.size, jax.jit(fn)(x, w8_t, scale),
+                           config=config.name() if spec != "default" else f"default {config.name()}")
+                except Exception as error:  # a config Mosaic rejects (shared memory, layouts): report it, go on
+                    emit(dict(base, variant="int8 mgpu", config=config.name(),
+                              error=f"{type(error).__name__}: {str(error)[:300]}"))
+        for spec in ([] if args.no_pallas else args.tilings.split(",")):
             tiling = parse_tiling(spec, args.rows, k, n)
             if tiling is None:
                 continue

@@ -86,14 +86,16 @@ def random_bf16_params(model, model_config, prompt_len: int, text_len: int):
 def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attention_impl: str | None, out,
               int8: bool = False, profile: str | None = None, layouts: tuple[str, ...] = ("separate",),
               packings: tuple[bool, ...] = (False,), cache_instruction: bool = False,
-              int8_layers: str = "all"):
+              int8_layers: str = "all", forward_options: dict | None = None):
     """int8: the int8 GEMMs take int8_matmul's setting at trace time (main calls this under
     int8_matmul.use(--int8-matmul, tilings)); the JSON line records that setting. int8_layers: which
     kernels become int8 (all: quantize.DEFAULT_PATTERN, llm: the LLM's layers only).
     cache_instruction: time the per-step call with the instruction encoded beforehand
     (SemanticVLA.encode_instruction: the text tower and FiLM layers, once per episode), not in the call.
     layouts: "separate" (q/k/v, gate/up as in the checkpoint) and/or "fused" (llama.fuse_projections),
-    measured back to back on the same weights; packings: each layout with its weight arrays as they are
+    measured back to back on the same weights; forward_options: XLA options for the timed per-step
+    call's compile alone (e.g. xla_gpu_command_buffer_scheduling_mode=CONCURRENT, whose extra temporaries
+    would not fit beside the instruction encoder's under a process-wide XLA_FLAGS on an 80 GB card); packings: each layout with its weight arrays as they are
     (False) and/or with the 0-/1-D ones packed into one array per dtype (True: deploy.pack_vectors)."""
     import jax
     import jax.numpy as jnp
@@ -146,7 +148,7 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
                 if cache_instruction:
                     batch["instruction"] = jax.block_until_ready(encode(call_params, batch))
                 start = time.time()
-                compiled = forward.lower(call_params, batch).compile()
+                compiled = forward.lower(call_params, batch).compile(compiler_options=forward_options or None)
                 compile_seconds = time.time() - start
                 print(f"[{name}] {label} batch {batch_size} compiled in {compile_seconds:.1f} s", file=sys.stderr,
                       flush=True)
@@ -169,7 +171,7 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
                            lora="merged", projections=layout,
                            vectors_packed=packed, weight_arrays=len(jax.tree.leaves(call_params)),
                            instruction_cached=cache_instruction, fresh_inputs_check=fresh,
-                           xla_flags=os.environ.get("XLA_FLAGS", ""),
+                           xla_flags=os.environ.get("XLA_FLAGS", ""), forward_xla_options=forward_options or None,
                            int8_action_error_vs_bf16=action_error,
                            device=str(jax.devices()[0].device_kind), jax=jax.__version__), out)
             del call_params
@@ -241,6 +243,9 @@ def main(argv=None):
     parser.add_argument("--profile", help="JAX: also write a profiler trace per (config, batch) under this "
                         "directory (summarise it with python -m bench.profile_summary)")
     parser.add_argument("--part", choices=["jax", "torch"], default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--forward-xla-options", default="",
+                        help="JAX: KEY=VALUE[,KEY=VALUE] XLA options for the timed forward's compile only, e.g. "
+                        "xla_gpu_command_buffer_scheduling_mode=CONCURRENT")
     parser.add_argument("--out", default=None)
     args = parser.parse_args(argv)
     batches = [int(b) for b in args.batches.split(",")]
@@ -248,6 +253,12 @@ def main(argv=None):
     layouts = tuple(args.projections.split(","))
     if layouts not in (("separate",), ("fused",), ("separate", "fused")):
         parser.error(f"--projections {args.projections!r}: use separate, fused or separate,fused")
+    forward_options = {}
+    for item in filter(None, args.forward_xla_options.split(",")):
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            parser.error(f"--forward-xla-options {item!r}: expected KEY=VALUE")
+        forward_options[key.removeprefix("--")] = value
     if args.part == "jax":
         sys.path.insert(0, ROOT)
         from svla_jax.models import int8_matmul as int8_gemm
@@ -259,7 +270,7 @@ def main(argv=None):
             for name in names:
                 bench_jax(name, batches, args.runs, args.prompt_len, args.attention_impl, args.out, args.int8,
                           args.profile, layouts, PACKINGS[args.pack_vectors], args.cache_instruction,
-                          args.int8_layers)
+                          args.int8_layers, forward_options)
         return
     if args.part == "torch":
         for name in names:
@@ -274,6 +285,7 @@ def main(argv=None):
     jax_args += ["--int8-tilings", args.int8_tilings] if args.int8 and args.int8_tilings else []
     jax_args += ["--projections", args.projections, "--pack-vectors", args.pack_vectors]
     jax_args += ["--cache-instruction"] if args.cache_instruction else []
+    jax_args += ["--forward-xla-options", args.forward_xla_options] if args.forward_xla_options else []
     jax_args += ["--profile", args.profile] if args.profile else []
     for name in names:
         run = lambda part, extra: subprocess.run([sys.executable, "-m", "bench.latency", "--part", part,

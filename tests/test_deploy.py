@@ -81,9 +81,12 @@ def test_latency_bench_times_a_cached_instruction(tmp_path):
 
     out = tmp_path / "latency.jsonl"
     latency.bench_jax("semanticvla:tiny", [1], runs=2, prompt_len=8, attention_impl=None, out=str(out),
-                      layouts=("fused",), packings=(True,), cache_instruction=True)
+                      layouts=("fused",), packings=(True,), cache_instruction=True,
+                      forward_options={"xla_gpu_command_buffer_scheduling_mode": "CONCURRENT"})
     [line] = [json.loads(line) for line in out.read_text().splitlines()]
     assert line["instruction_cached"] and line["vectors_packed"] and line["latency_ms"] > 0
+    # the timed forward's own compile options (XLA rejects a bad value: INVALID_ARGUMENT)
+    assert line["forward_xla_options"] == {"xla_gpu_command_buffer_scheduling_mode": "CONCURRENT"}
 
 
 def test_latency_bench_records_the_int8_gemm_setting_in_effect(tmp_path):
