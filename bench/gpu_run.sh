@@ -231,12 +231,14 @@ case "$part" in
     # SIM_NJMAX: constraint rows per world, comma list (default 1024), e.g. 1024,512
     # SIM_LS_ITERATIONS: line-search iteration caps, comma list (default: the scene's, 50), e.g. 50,10
     # SIM_JACOBIAN: constraint Jacobian layouts, comma list (default: the scene's, auto = sparse), e.g. dense,auto
+    # SIM_SLEEP: MuJoCo island sleeping, comma list of on/off (default: the scene's, off), e.g. on,off: bodies at
+    # rest drop out of the solve (CPU, 8 worlds, settled objects: 270 -> 48 constraint rows, 625 -> 13 contacts)
     # SIM_WORLDS / SIM_SOLVERS / SIM_TIMEOUT fit it to the device time left (the first pairs measure first)
     timeout "${SIM_TIMEOUT:-560}" python -m bench.sim_speed --scene-dir "$SCENE" --worlds "${SIM_WORLDS:-2048,512,64}" \
       --image-size 128 --steps 10 --substep split --solver "${SIM_SOLVERS:-default,fast}" --physics-only \
       --render-cache "${SIM_RENDER_CACHE:-on,off}" --constraints-per-world "${SIM_NJMAX:-1024}" \
       ${SIM_LS_ITERATIONS:+--ls-iterations "$SIM_LS_ITERATIONS"} \
-      ${SIM_JACOBIAN:+--jacobian "$SIM_JACOBIAN"} \
+      ${SIM_JACOBIAN:+--jacobian "$SIM_JACOBIAN"} ${SIM_SLEEP:+--sleep "$SIM_SLEEP"} \
       --groups "${SIM_GROUPS:-1}" --streams "${SIM_STREAMS:-off}" ${SIM_HLO:+--hlo-dir /root/hlo} \
       ${SIM_PROFILE:+--profile /root/prof_sim} ${SIM_PROFILE_ALL:+--profile-all} --out "$OUT/sim_speed.json" > "$OUT/sim_speed.log" 2>&1
     echo "sim_speed exit $?" >> "$OUT/status.txt"

@@ -102,7 +102,11 @@ def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, s
         return states, (jnp.max(jnp.stack([jnp.max(d.nacon) for d in data])),
                         jnp.max(jnp.stack([jnp.max(d.nefc) for d in data])),
                         jnp.mean(jnp.stack([o[1] for o in out])),
-                        jnp.concatenate([d.solver_niter for d in data]))
+                        jnp.concatenate([d.solver_niter for d in data]),
+                        # constraint rows (mean over worlds) and the share of body trees awake (sleep on: the
+                        # rest are frozen), at the last substep of each control step
+                        jnp.mean(jnp.concatenate([d.nefc for d in data]).astype(jnp.float32)),
+                        jnp.mean(jnp.concatenate([d.tree_awake for d in data]).astype(jnp.float32)))
 
     t0 = time.perf_counter()
     rollout = jax.jit(lambda s, a: jax.lax.scan(body, s, a)).lower(states, actions).compile()
@@ -111,7 +115,7 @@ def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, s
     jax.block_until_ready(rollout(states, actions))
     compile_s = time.perf_counter() - t0
     t0 = time.perf_counter()
-    final, (contacts, constraints, checksums, niter) = jax.block_until_ready(rollout(states, actions))
+    final, (contacts, constraints, checksums, niter, mean_rows, awake) = jax.block_until_ready(rollout(states, actions))
     seconds = time.perf_counter() - t0
     if profile:
         with jax.profiler.trace(profile):
@@ -131,6 +135,8 @@ def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, s
             "peak_contacts_per_world": float(contacts.max()) / per_group, "contact_buffer_per_world":
             env.contacts_per_world, "peak_constraints_per_world": int(constraints.max()),
             "constraint_buffer_per_world": env.constraints_per_world,
+            "mean_constraints_per_world_by_step": [round(float(v), 1) for v in mean_rows],
+            "awake_tree_share_by_step": [round(float(v), 3) for v in awake],
             # worlds whose constraint or contact buffer overflowed at any substep (MJX-warp latches it; the
             # peaks above are sampled at the last substep of each control step only)
             "buffer_overflow_worlds": overflow,

@@ -1,7 +1,8 @@
 """Command-line solver sweeps shared by bench/sim_fidelity.py and bench/sim_speed.py.
 
-`--solver` (Env's SOLVER_PRESETS) and `--iterations`, `--ls-iterations`, `--tolerance`, `--jacobian`
-(overriding the preset) each take a comma list; `solver_grid(args)` gives Env keyword arguments for every combination.
+`--solver` (Env's SOLVER_PRESETS) and `--iterations`, `--ls-iterations`, `--tolerance`, `--jacobian`,
+`--sleep` (overriding the preset) each take a comma list; `solver_grid(args)` gives Env keyword arguments
+for every combination.
 """
 from __future__ import annotations
 
@@ -23,6 +24,8 @@ def add_solver_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--tolerance", type=comma_list(float), default=None, help="solver tolerance(s)")
     parser.add_argument("--jacobian", type=comma_list(str), default=None,
                         help="constraint Jacobian layout(s): auto, dense, sparse (svla_jax.sim.env.JACOBIAN_LAYOUTS)")
+    parser.add_argument("--sleep", type=comma_list(str), default=None,
+                        help="MuJoCo island sleeping, comma list of off/on (default: the scene's, off in LIBERO)")
 
 
 def solver_grid(parser: argparse.ArgumentParser, args) -> list[dict]:
@@ -34,6 +37,11 @@ def solver_grid(parser: argparse.ArgumentParser, args) -> list[dict]:
     jacobians = args.jacobian or [None]
     if not set(jacobians) <= set(JACOBIAN_LAYOUTS) | {None}:
         parser.error(f"--jacobian: each of {','.join(jacobians)!r} must be one of {tuple(JACOBIAN_LAYOUTS)}")
-    lists = [args.iterations or [None], args.ls_iterations or [None], args.tolerance or [None], jacobians]
-    return [{"solver": preset, "solver_iterations": it, "ls_iterations": ls, "tolerance": tol, "jacobian": jac}
-            for preset in args.solver for it, ls, tol, jac in itertools.product(*lists)]
+    sleeps = args.sleep or [None]
+    if not set(sleeps) <= {"on", "off", None}:
+        parser.error(f"--sleep: each of {','.join(sleeps)!r} must be on or off")
+    sleeps = [None if value is None else value == "on" for value in sleeps]
+    lists = [args.iterations or [None], args.ls_iterations or [None], args.tolerance or [None], jacobians, sleeps]
+    return [{"solver": preset, "solver_iterations": it, "ls_iterations": ls, "tolerance": tol, "jacobian": jac,
+             "sleep": sleep}
+            for preset in args.solver for it, ls, tol, jac, sleep in itertools.product(*lists)]

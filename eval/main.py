@@ -61,6 +61,10 @@ def parse(argv: list[str]):
                    help="MJX solver preset (svla_jax.sim.env.SOLVER_PRESETS): default (the scene's: 100 Newton "
                         "iterations), fast (10) or safe (20); both kept the 100-step fidelity against robosuite "
                         "within a fifth of the issue's limits on all four suites (docs/SIM.md)")
+    p.add_argument("--sleep", choices=("off", "on"), default="off",
+                   help="MuJoCo island sleeping: objects at rest leave the physics until the robot touches "
+                        "them (fewer contacts and constraint rows per substep); off: LIBERO's physics as it is. "
+                        "Its fidelity against robosuite: docs/SIM.md")
     p.add_argument("--sim-cache", help="scene cache directory (default $SVLA_SIM_CACHE or ~/.cache/svla_jax/sim)")
     p.add_argument("--out", help="output directory (default <checkpoint>/eval)")
     p.add_argument("--weights", choices=("inference", "int8", "trained"), default="inference",
@@ -116,7 +120,7 @@ def _options(args):
                        image_size=args.image_size, center_crop=args.center_crop, unnorm_key=args.unnorm_key,
                        video_trials=args.video_trials, sim_cache=args.sim_cache,
                        contacts_per_world=args.contacts_per_world, constraints_per_world=args.constraints_per_world,
-                       solver=args.solver)
+                       solver=args.solver, sleep=args.sleep == "on")
 
 
 def _run_settings(args, overrides: list[str]) -> dict:
@@ -128,7 +132,7 @@ def _run_settings(args, overrides: list[str]) -> dict:
             "config_overrides": sorted(overrides), "weights": args.weights, "trials": args.trials,
             "max_steps": args.max_steps, "wait_steps": args.wait_steps, "exec_steps": args.exec_steps,
             "image_size": args.image_size, "center_crop": args.center_crop, "unnorm_key": args.unnorm_key,
-            "solver": args.solver, "contacts_per_world": args.contacts_per_world,
+            "solver": args.solver, "sleep": args.sleep, "contacts_per_world": args.contacts_per_world,
             "constraints_per_world": args.constraints_per_world}
 
 

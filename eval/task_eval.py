@@ -31,6 +31,7 @@ class EvalOptions:
     contacts_per_world: int | None = None  # the simulator's buffers; None: svla_jax.sim.Env's defaults
     constraints_per_world: int | None = None
     solver: str = "default"  # svla_jax.sim.env.SOLVER_PRESETS
+    sleep: bool = False  # MuJoCo island sleeping (svla_jax.sim.env.solver_model)
 
 
 def evaluate_task(policy, suite: str, task_id: int, trial_ids: Sequence[int], options: EvalOptions,
@@ -54,7 +55,7 @@ def evaluate_task(policy, suite: str, task_id: int, trial_ids: Sequence[int], op
     buffers = {name: getattr(options, name) for name in ("contacts_per_world", "constraints_per_world")
                if getattr(options, name) is not None}
     env = make_env(suite, task_id, image_size=options.image_size, cache_dir=options.sim_cache,
-                   num_worlds=len(trial_ids), cameras=cameras, solver=options.solver, **buffers)
+                   num_worlds=len(trial_ids), cameras=cameras, solver=options.solver, sleep=options.sleep, **buffers)
     if trial_ids.max() >= env.num_init_states:
         raise ValueError(f"--trials {trial_ids.max() + 1} exceeds the {env.num_init_states} packaged initial states "
                          f"of {suite}/{task_id}; use at most {env.num_init_states}")

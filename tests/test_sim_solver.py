@@ -77,3 +77,50 @@ def test_dense_jacobian_gives_the_sparse_physics(fast_env):
     np.testing.assert_allclose(finals[1], finals[0], atol=1e-6)
     with pytest.raises(ValueError, match=r"jacobian must be one of \('dense', 'sparse', 'auto'\), got 'csr'"):
         solver_model(fast_env.scene.mj_model, jacobian="csr")
+
+
+def test_sleep_sets_the_enable_bit_on_a_copy(fast_env):
+    import mujoco
+
+    bit = int(mujoco.mjtEnableBit.mjENBL_SLEEP)
+    scene_model = fast_env.scene.mj_model
+    assert not scene_model.opt.enableflags & bit and fast_env.solver["sleep"] is False  # LIBERO: off
+    model, settings = solver_model(scene_model, "fast", sleep=True)
+    assert model.opt.enableflags & bit and settings["sleep"] is True and "enableflags" in settings["overridden"]
+    assert not scene_model.opt.enableflags & bit  # the cached scene keeps its own
+    off, off_settings = solver_model(model, sleep=False)
+    assert not off.opt.enableflags & bit and off_settings["sleep"] is False
+    assert solver_model(scene_model, sleep=False)[0] is scene_model  # already off: nothing to copy
+    with pytest.raises(ValueError, match="sleep must be True, False or None"):
+        solver_model(scene_model, sleep="on")
+    cg = solver_model(scene_model)[0].__copy__()
+    cg.opt.solver = mujoco.mjtSolver.mjSOL_CG
+    with pytest.raises(ValueError, match="sleep=True needs the Newton solver"):
+        solver_model(cg, sleep=True)
+
+
+def test_sleep_freezes_settled_objects_and_drops_their_rows(fast_env):
+    """With the arm held still, the objects settle onto the table, fall asleep and leave the solve; their
+    positions stay where the awake simulation puts them, to well within the fidelity limit (1 cm)."""
+    import jax
+    import jax.numpy as jnp
+    import mujoco
+
+    asleep_env = Env(fast_env.scene, solver="fast", sleep=True)
+    assert asleep_env.solver["sleep"] and int(asleep_env.mx.opt.enableflags) & int(mujoco.mjtEnableBit.mjENBL_SLEEP)
+    hold = jnp.zeros((6, 7), jnp.float32).at[:, 6].set(-1.0)  # no motion, gripper open
+    rows, positions = {}, {}
+    for name, env in (("awake", fast_env), ("sleep", asleep_env)):
+        def step(state, action, env=env):
+            state = env.step(state, action)
+            return state, (state.data._impl.nefc, state.data._impl.tree_awake)
+        final, (nefc, awake) = jax.jit(lambda s, a: jax.lax.scan(step, s, a))(env.reset(0), hold)
+        rows[name] = np.asarray(nefc).reshape(-1)
+        positions[name] = np.asarray(final.data.xpos)[list(env.meta["object_body_ids"].values())]
+        if name == "sleep":
+            object_trees = {int(env.mj_model.body_treeid[b]) for b in env.meta["object_body_ids"].values()}
+            assert not np.asarray(awake)[-1].reshape(-1)[sorted(object_trees)].any()  # all asleep at the end
+        else:
+            assert np.asarray(awake).all()  # without sleep every tree stays awake
+    assert rows["sleep"][-1] < rows["awake"][-1] / 2, rows
+    assert np.abs(positions["sleep"] - positions["awake"]).max() < 1e-3

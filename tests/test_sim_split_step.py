@@ -109,4 +109,26 @@ def test_unsupported_models():
     rk4 = mujoco.MjModel.from_xml_string('<mujoco><option integrator="RK4"/><worldbody/></mujoco>')
     assert "RK4" in split_step.unsupported_reason(rk4)
     sleepy = mujoco.MjModel.from_xml_string('<mujoco><option><flag sleep="enable"/></option><worldbody/></mujoco>')
-    assert "sleep" in split_step.unsupported_reason(sleepy)
+    assert split_step.unsupported_reason(sleepy) is None  # step1 runs forward's wake first
+
+
+def test_split_step_with_sleep_matches_forward_step(env):
+    """Island sleeping on: the objects settle, fall asleep, and both substep modes agree on the way,
+    the sleep state included (split's step1 wakes trees as forward does, split_step's docstring)."""
+    envs = {mode: Env(env.scene, num_worlds=2, substep=mode, solver="fast", sleep=True)
+            for mode in ("split", "forward_step")}
+    assert envs["split"].substep_mode == "split"
+    still = jnp.zeros((2, 7), jnp.float32).at[:, 6].set(-1.0)
+
+    def roll(e):
+        def control_step(s, _):
+            s = jax.vmap(e.step)(s, still)
+            return s, (s.data.qpos, s.data._impl.tree_awake, s.data._impl.nefc)
+        return jax.jit(lambda s: jax.lax.scan(control_step, s, None, length=5)[1])(
+            jax.jit(jax.vmap(e.reset))(jnp.arange(2)))
+
+    split, old = roll(envs["split"]), roll(envs["forward_step"])
+    assert not np.asarray(old[1][-1])[:, 1:].any()  # the objects' trees (1..) are asleep at the end
+    np.testing.assert_array_equal(np.asarray(split[1]), np.asarray(old[1]))  # same trees asleep, step by step
+    np.testing.assert_array_equal(np.asarray(split[2]), np.asarray(old[2]))
+    np.testing.assert_allclose(np.asarray(split[0]), np.asarray(old[0]), rtol=1e-5, atol=2e-6)

@@ -18,8 +18,9 @@ used when the split bridge is unavailable for the installed mujoco.
 
 Solver: by default the scene's own `mj_model.opt` (LIBERO: Newton, elliptic cones, 100 iterations,
 ls_iterations 50, tolerance 1e-8). `Env(..., solver="fast")` or `"safe"` (SOLVER_PRESETS) or the keyword
-overrides `solver_iterations`, `ls_iterations`, `tolerance`, `jacobian` apply to a copy of the MjModel
-before `mjx.put_model`; the values in use are in `env.solver`. docs/SIM.md has the fidelity sweep behind
+overrides `solver_iterations`, `ls_iterations`, `tolerance`, `jacobian`, `sleep` (MuJoCo's island
+sleeping, off in LIBERO's scenes) apply to a copy of the MjModel before `mjx.put_model`; the values in
+use are in `env.solver`. docs/SIM.md has the fidelity sweep behind
 the preset.
 
 Images: `render(states)` through render.CameraRenderer, whose static background cache for
@@ -97,11 +98,15 @@ def without_render_only_fields(mx):
 
 
 def solver_model(mj_model, solver: str = "default", *, solver_iterations: int | None = None,
-                 ls_iterations: int | None = None, tolerance: float | None = None, jacobian: str | None = None):
+                 ls_iterations: int | None = None, tolerance: float | None = None, jacobian: str | None = None,
+                 sleep: bool | None = None):
     """(model, settings): `mj_model`, or a copy of it with the preset / overrides applied to its opt.
 
     Explicit keyword values win over the preset's; None keeps the preset's or the scene's value.
-    jacobian: a key of JACOBIAN_LAYOUTS.
+    jacobian: a key of JACOBIAN_LAYOUTS. sleep: MuJoCo's island sleeping (opt.enableflags' mjENBL_SLEEP;
+    LIBERO's scenes have it off). A body tree at rest (speed under opt.sleep_tolerance for a while)
+    stops being simulated until an awake body touches it, so its contacts and constraint rows drop out
+    of the solve. That changes the physics slightly; docs/SIM.md has its fidelity against robosuite.
     `settings` holds the values in use plus the preset's name. The given model is never modified.
     """
     if solver not in SOLVER_PRESETS:
@@ -120,6 +125,14 @@ def solver_model(mj_model, solver: str = "default", *, solver_iterations: int | 
         if jacobian not in JACOBIAN_LAYOUTS:
             raise ValueError(f"jacobian must be one of {tuple(JACOBIAN_LAYOUTS)}, got {jacobian!r}")
         wanted["jacobian"] = int(JACOBIAN_LAYOUTS[jacobian])
+    if sleep is not None:
+        if not isinstance(sleep, (bool, np.bool_)):
+            raise ValueError(f"sleep must be True, False or None (the scene's setting), got {sleep!r}")
+        if sleep and mj_model.opt.solver != mujoco.mjtSolver.mjSOL_NEWTON:
+            raise ValueError(f"sleep=True needs the Newton solver (MJX-warp's sleeping supports no other); "
+                             f"this scene uses {mujoco.mjtSolver(mj_model.opt.solver).name}")
+        bit = int(mujoco.mjtEnableBit.mjENBL_SLEEP)
+        wanted["enableflags"] = (int(mj_model.opt.enableflags) | bit) if sleep else (int(mj_model.opt.enableflags) & ~bit)
     changed = {k: v for k, v in wanted.items() if getattr(mj_model.opt, k) != v}
     if changed:
         mj_model = copy.copy(mj_model)  # the scene's model (cached by load_scene's caller) stays as it is
@@ -130,6 +143,7 @@ def solver_model(mj_model, solver: str = "default", *, solver_iterations: int | 
                 "tolerance": float(opt.tolerance), "solver": mujoco.mjtSolver(opt.solver).name[len("mjSOL_"):],
                 "cone": mujoco.mjtCone(opt.cone).name[len("mjCONE_"):],
                 "jacobian": mujoco.mjtJacobian(opt.jacobian).name[len("mjJAC_"):],
+                "sleep": bool(opt.enableflags & mujoco.mjtEnableBit.mjENBL_SLEEP),
                 "overridden": sorted(changed)}
     return mj_model, settings
 
@@ -170,7 +184,7 @@ class Env:
                  cameras: tuple = ("agentview", "robot0_eye_in_hand"), protocol_flip: bool = True,
                  substep: str = "split", solver: str = "default", solver_iterations: int | None = None,
                  ls_iterations: int | None = None, tolerance: float | None = None, jacobian: str | None = None,
-                 render_cache: bool = True):
+                 sleep: bool | None = None, render_cache: bool = True):
         release_dropped_envs()
         self.scene = scene
         self.render_cache = bool(render_cache)  # render.CameraRenderer's cache_static
@@ -181,7 +195,7 @@ class Env:
         # the scene's MjModel, or a copy with the solver preset / overrides (see solver_model)
         self.mj_model, self.solver = solver_model(scene.mj_model, solver, solver_iterations=solver_iterations,
                                                   ls_iterations=ls_iterations, tolerance=tolerance,
-                                                  jacobian=jacobian)
+                                                  jacobian=jacobian, sleep=sleep)
         self.mx = without_render_only_fields(mjx.put_model(self.mj_model, impl="warp"))
         # MJX-warp's own reading of "auto" (sparse above 32 dofs; C MuJoCo's threshold is 60)
         self.solver["sparse"] = bool(self.mx._impl.is_sparse)

@@ -22,8 +22,11 @@ fwd_position(factorize=False) and factorises M in fwd_acceleration(factorize=Tru
 fwd_position(factorize=True) and `step2` fwd_acceleration(factorize=False), which solves with that
 qLD: one factorisation either way, and M (crb) is valid after step1 for the controller. The solver
 warm start (qacc_warmstart) is written only when integrating, so the extra forward of the old path
-does not change it. Differences, refused by `unsupported_reason`: `forward` first wakes sleeping
-trees when sleep is enabled, `step1` does not; `step2` integrates RK4 models with Euler.
+does not change it. With sleep enabled, `forward` first wakes the trees a user change disturbed
+(`sleep.wake`, then `sleep.update_sleep`) and `step1` does not, so our step1 phase runs those two first;
+in a rollout they change nothing (only a reset or an edit of qvel or applied forces disturbs a sleeping
+tree), so the phases still match forward + step. Refused by `unsupported_reason`: RK4 models, which
+`step2` integrates with Euler.
 
 Checked against mujoco / mujoco-mjx 3.17.0 (warp-lang 1.18.0). Relies on private names of
 mujoco.mjx.warp.forward (`_step_shim.__wrapped__`, `_step_jax_impl`, the global `mjwarp`) and of
@@ -71,9 +74,20 @@ def _build():
     for fn in ("step1", "step2"):
         if not callable(getattr(mjwarp, fn, None)):
             raise AttributeError(f"mujoco_warp has no {fn}")
+    from mujoco.mjx.third_party.mujoco_warp._src import sleep as mjw_sleep
+    from mujoco.mjx.third_party.mujoco_warp._src.types import DisableBit, EnableBit
+
+    def step1_waking(m, d):
+        # what forward does before its position stage and step1 does not (module docstring)
+        if m.opt.enableflags & EnableBit.SLEEP and not m.opt.disableflags & DisableBit.ISLAND:
+            mjw_sleep.wake(m, d)
+            mjw_sleep.update_sleep(m, d)
+        mjwarp.step1(m, d)
+
+    phases = {"step1": step1_waking, "step2": mjwarp.step2}
 
     def make(phase: str):
-        proxy = types.SimpleNamespace(step=getattr(mjwarp, phase))
+        proxy = types.SimpleNamespace(step=phases[phase])
         new_shim = ffi.format_args_for_warp(_clone(raw_shim, {"mjwarp": proxy}, f"_{phase}_shim"))
         new_impl = _clone(impl, {"_step_shim": new_shim}, f"_{phase}_jax_impl")
 
@@ -117,9 +131,6 @@ def unsupported_reason(mj_model) -> str | None:
     opt = mj_model.opt
     if opt.integrator == mujoco.mjtIntegrator.mjINT_RK4:
         return "RK4 integrator (mujoco_warp's step2 integrates it with Euler)"
-    sleep = opt.enableflags & mujoco.mjtEnableBit.mjENBL_SLEEP
-    if sleep and not opt.disableflags & mujoco.mjtDisableBit.mjDSBL_ISLAND:
-        return "sleep enabled (forward wakes trees first, step1 does not)"
     return None
 
 
