@@ -93,10 +93,11 @@ def bench_jax(name: str, batches: list[int], runs: int, prompt_len: int, attenti
     cache_instruction: time the per-step call with the instruction encoded beforehand
     (SemanticVLA.encode_instruction: the text tower and FiLM layers, once per episode), not in the call.
     layouts: "separate" (q/k/v, gate/up as in the checkpoint) and/or "fused" (llama.fuse_projections),
-    measured back to back on the same weights; forward_options: XLA options for the timed per-step
-    call's compile alone (e.g. xla_gpu_command_buffer_scheduling_mode=CONCURRENT, whose extra temporaries
-    would not fit beside the instruction encoder's under a process-wide XLA_FLAGS on an 80 GB card); packings: each layout with its weight arrays as they are
-    (False) and/or with the 0-/1-D ones packed into one array per dtype (True: deploy.pack_vectors)."""
+    measured back to back on the same weights; packings: each layout with its weight arrays as they are
+    (False) and/or with the 0-/1-D ones packed into one array per dtype (True: deploy.pack_vectors).
+    forward_options: XLA options for the timed per-step call's compile alone, e.g.
+    xla_gpu_command_buffer_scheduling_mode=CONCURRENT (as a process-wide XLA_FLAGS it also reached the
+    instruction encoder, whose program then asked for 39 GiB more and ran out of memory on an H100)."""
     import jax
     import jax.numpy as jnp
 

@@ -20,8 +20,7 @@ Solver: by default the scene's own `mj_model.opt` (LIBERO: Newton, elliptic cone
 ls_iterations 50, tolerance 1e-8). `Env(..., solver="fast")` or `"safe"` (SOLVER_PRESETS) or the keyword
 overrides `solver_iterations`, `ls_iterations`, `tolerance`, `jacobian`, `sleep` (MuJoCo's island
 sleeping, off in LIBERO's scenes) apply to a copy of the MjModel before `mjx.put_model`; the values in
-use are in `env.solver`. docs/SIM.md has the fidelity sweep behind
-the preset.
+use are in `env.solver`. docs/SIM.md has the fidelity sweep behind the preset, and sleep's.
 
 Images: `render(states)` through render.CameraRenderer, whose static background cache for
 world-fixed cameras (`render_cache=True`, the default) gives the same images as a full trace, faster.
@@ -131,8 +130,8 @@ def solver_model(mj_model, solver: str = "default", *, solver_iterations: int | 
         if sleep and mj_model.opt.solver != mujoco.mjtSolver.mjSOL_NEWTON:
             raise ValueError(f"sleep=True needs the Newton solver (MJX-warp's sleeping supports no other); "
                              f"this scene uses {mujoco.mjtSolver(mj_model.opt.solver).name}")
-        bit = int(mujoco.mjtEnableBit.mjENBL_SLEEP)
-        wanted["enableflags"] = (int(mj_model.opt.enableflags) | bit) if sleep else (int(mj_model.opt.enableflags) & ~bit)
+        flags, bit = int(mj_model.opt.enableflags), int(mujoco.mjtEnableBit.mjENBL_SLEEP)
+        wanted["enableflags"] = flags | bit if sleep else flags & ~bit
     changed = {k: v for k, v in wanted.items() if getattr(mj_model.opt, k) != v}
     if changed:
         mj_model = copy.copy(mj_model)  # the scene's model (cached by load_scene's caller) stays as it is
