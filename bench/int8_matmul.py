@@ -117,14 +117,17 @@ def main(argv=None) -> int:
         one = lambda impl, tiling=None: jax.jit(lambda a, b, c: int8_matmul(a, b, c, impl, tiling))(x, w8, scale)
         us = timed(chain(lambda a, b, c: int8_matmul(a, b, c, "xla")), x, w8, scale)
         record("int8 xla", us, w8.size, one("xla"))
-        if args.mgpu_configs:
+        if args.mgpu_configs and jax.default_backend() != "gpu":
+            emit(dict(base, variant="int8 mgpu", error=f"the Mosaic GPU kernel needs a Hopper GPU; this backend is "
+                                                       f"{jax.default_backend()}"))
+        elif args.mgpu_configs:
             from bench.int8_matmul_mgpu import MgpuConfig, check_shapes, default_config, mgpu_int8_matmul
 
-            w8_t = jnp.asarray(w8.T)  # the kernel's layout, made once (quantize.transpose_int8 does it at deploy)
+            w8_t = jnp.asarray(w8.T)  # the kernel's [N, K] layout, made once, outside the timed calls
             num_sms = jax.devices()[0].core_count
             for spec in args.mgpu_configs.split(","):
                 config = default_config(args.rows, k, n) if spec == "default" else MgpuConfig.parse(spec)
-                problem = check_shapes(-(-args.rows // config.cta_n) * config.cta_n, k, n, config)
+                problem = check_shapes(config.padded_tokens(args.rows), k, n, config)
                 if problem:
                     emit(dict(base, variant="int8 mgpu", config=config.name(), error=problem))
                     continue

@@ -61,6 +61,10 @@ class MgpuConfig:
     def cta_n(self) -> int:
         return self.tile_n * (2 if self.wg_dimension == "n" else 1)
 
+    def padded_tokens(self, tokens: int) -> int:
+        """`tokens` rounded up to the CTA's token tile (what mgpu_int8_matmul pads x to)."""
+        return -(-tokens // self.cta_n) * self.cta_n
+
     def name(self) -> str:
         return (f"m{self.tile_m}n{self.tile_n}k{self.tile_k}s{self.stages}wg{self.wg_dimension}"
                 f"sk{self.split_k}c{self.cluster_m}")
@@ -95,13 +99,17 @@ def default_config(tokens: int, k: int, n: int, num_sms: int = 132) -> MgpuConfi
     """A config for y^T [n, tokens] over k: CTA tiles of 128 weight rows x 128 tokens, and K split
     until there is about one tile per SM (each CTA re-reads its tokens' activations from L2, so narrower
     weight tiles would read more activation bytes than weight bytes)."""
+    best = None
     for split_k in (1, 2, 4, 8):
         config = MgpuConfig(tile_m=64, tile_n=128, tile_k=64, stages=4, wg_dimension="m", split_k=split_k)
-        if check_shapes(-(-tokens // 128) * 128, k, n, config):
+        problem = check_shapes(config.padded_tokens(tokens), k, n, config)
+        if problem:
+            if best is None:
+                raise ValueError(f"no default mgpu config tiles K={k}, N={n}: {problem}")
             break
         best = config
         if (n // config.cta_m) * split_k >= num_sms * 3 // 4:
-            return config
+            break
     return best
 
 
@@ -134,6 +142,7 @@ def transposed_product(kernel_t: jax.Array, x_t: jax.Array, config: MgpuConfig, 
     b_transforms = _transforms(plgpu, cta_n, x_t.dtype, "activations")
     out_transforms = _transforms(plgpu, epi_n, out_dtype, "output")
     wg_on_m = config.wg_dimension == "m"
+    slots = min(2, (tile_m // epi_m) * (tile_n // epi_n))  # output staging buffers per warpgroup
 
     def body(a_gmem, b_gmem, out_gmem, out_smem):
         def pipeline(step_body, compute_context):
@@ -178,10 +187,9 @@ def transposed_product(kernel_t: jax.Array, x_t: jax.Array, config: MgpuConfig, 
                         acc = acc_ref[...].astype(out_dtype)
                         plgpu.wait_smem_to_gmem(0, wait_read_only=True)
                         out_rows = out_gmem.at[pl.ds(split * n + m_idx * cta_m, cta_m), t_cols].at[wg_m, wg_n]
-                        slots = (tile_m // epi_m) * (tile_n // epi_n)
                         for i in range(tile_m // epi_m):
                             for j in range(tile_n // epi_n):
-                                slot = (i * (tile_n // epi_n) + j) % min(2, slots)
+                                slot = (i * (tile_n // epi_n) + j) % slots
                                 plgpu.wait_smem_to_gmem(1, wait_read_only=True)
                                 out_smem[wg, slot] = acc[i * epi_m:(i + 1) * epi_m, j * epi_n:(j + 1) * epi_n]
                                 plgpu.commit_smem()
@@ -200,7 +208,6 @@ def transposed_product(kernel_t: jax.Array, x_t: jax.Array, config: MgpuConfig, 
 
         plgpu.wait_smem_to_gmem(0, wait_read_only=True)
 
-    slots = min(2, (tile_m // epi_m) * (tile_n // epi_n))
     kernel = plgpu.kernel(
         body,
         out_type=jax.ShapeDtypeStruct((config.split_k * n, tokens), out_dtype),
@@ -223,7 +230,7 @@ def mgpu_int8_matmul(x2d: jax.Array, kernel_t: jax.Array, scale: jax.Array, conf
     if kernel_t.shape[1] != k or scale.shape != (n,):
         raise ValueError(f"mgpu int8 matmul shapes do not match: x {x2d.shape}, kernel_t {kernel_t.shape} "
                          f"(expected [N, {k}]), scale {scale.shape}")
-    padded = -(-tokens // config.cta_n) * config.cta_n
+    padded = config.padded_tokens(tokens)
     x_t = jnp.pad(x2d, ((0, padded - tokens), (0, 0))).T if padded != tokens else x2d.T
     partials = transposed_product(kernel_t, x_t, config, num_sms)
     # one fusion: the sum over splits, the per-channel scale, the transpose back, the cast

@@ -98,14 +98,14 @@ def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, s
         out = [f(s, a) for f, s, a in zip(steppers, states, action)]
         states = tuple(o[0] for o in out)
         data = [s.data._impl for s in states]
+        rows = jnp.concatenate([d.nefc for d in data])  # constraint rows per world, last substep of the step
         # contact / constraint buffer use (MJX-warp: one contact buffer shared by a group's worlds)
         return states, (jnp.max(jnp.stack([jnp.max(d.nacon) for d in data])),
-                        jnp.max(jnp.stack([jnp.max(d.nefc) for d in data])),
+                        jnp.max(rows),
                         jnp.mean(jnp.stack([o[1] for o in out])),
                         jnp.concatenate([d.solver_niter for d in data]),
-                        # constraint rows (mean over worlds) and the share of body trees awake (sleep on: the
-                        # rest are frozen), at the last substep of each control step
-                        jnp.mean(jnp.concatenate([d.nefc for d in data]).astype(jnp.float32)),
+                        # mean rows over worlds, and the share of body trees awake (sleep on: the rest are frozen)
+                        jnp.mean(rows.astype(jnp.float32)),
                         jnp.mean(jnp.concatenate([d.tree_awake for d in data]).astype(jnp.float32)))
 
     t0 = time.perf_counter()

@@ -38,6 +38,11 @@ def test_default_config_gives_most_sms_a_tile(shape):
     assert n // config.cta_m * config.split_k >= 99, config  # 3/4 of an H100's 132 SMs
 
 
+def test_default_config_names_a_shape_it_cannot_tile():
+    with pytest.raises(ValueError, match="N=4000"):
+        mgpu.default_config(128, 4096, 4000)
+
+
 def _lower(config, k, n, tokens=128):
     operands = (jax.ShapeDtypeStruct((tokens, k), jnp.bfloat16), jax.ShapeDtypeStruct((n, k), jnp.int8),
                 jax.ShapeDtypeStruct((n,), jnp.float32))
