@@ -233,9 +233,12 @@ case "$part" in
     # SIM_JACOBIAN: constraint Jacobian layouts, comma list (default: the scene's, auto = sparse), e.g. dense,auto
     # SIM_SLEEP: MuJoCo island sleeping, comma list of on/off (default: the scene's, off), e.g. on,off: bodies at
     # rest drop out of the solve (CPU, 8 worlds, settled objects: 270 -> 48 constraint rows, 625 -> 13 contacts)
+    # SIM_STEPS: control steps per timed rollout (default 10); SIM_SETTLE: untimed no-op steps before it
+    # (eval.main's wait steps are 10: the objects at rest, asleep with SIM_SLEEP=on, as when a policy acts)
     # SIM_WORLDS / SIM_SOLVERS / SIM_TIMEOUT fit it to the device time left (the first pairs measure first)
     timeout "${SIM_TIMEOUT:-560}" python -m bench.sim_speed --scene-dir "$SCENE" --worlds "${SIM_WORLDS:-2048,512,64}" \
-      --image-size 128 --steps 10 --substep split --solver "${SIM_SOLVERS:-default,fast}" --physics-only \
+      --image-size 128 --steps "${SIM_STEPS:-10}" --settle-steps "${SIM_SETTLE:-0}" --substep split \
+      --solver "${SIM_SOLVERS:-default,fast}" --physics-only \
       --render-cache "${SIM_RENDER_CACHE:-on,off}" --constraints-per-world "${SIM_NJMAX:-1024}" \
       ${SIM_LS_ITERATIONS:+--ls-iterations "$SIM_LS_ITERATIONS"} \
       ${SIM_JACOBIAN:+--jacobian "$SIM_JACOBIAN"} ${SIM_SLEEP:+--sleep "$SIM_SLEEP"} \

@@ -29,6 +29,9 @@ bench/sim_fidelity's scripted motion. The GPU run of the presets (docs/SIM.md, "
 
     python -m bench.sim_speed --worlds 2048 --image-size 128 --steps 10 --physics-only --solver default,fast,safe
 
+`--settle-steps 10` first runs eval.main's 10 wait steps of LIBERO's no-op, untimed, so that the timed
+rollout starts where a policy's first action does: the objects at rest (asleep, with `--sleep on`).
+
 `--constraints-per-world 1024,512` times the constraint-row buffer (MJX-warp's njmax): many solver
 kernels launch one thread per (world, row) of it, used or not.
 
@@ -53,9 +56,24 @@ from svla_jax.sim import cpu_flags  # imports jax but starts no backend
 cpu_flags.apply()  # MJX on the CPU (a CPU-only flag, so harmless on a GPU), before JAX starts a backend
 
 
+def settle(env, states, steps: int):
+    """`steps` control steps of LIBERO's no-op (eval/rollout.py's WAIT_ACTION, gripper open) from `states`
+    (a batch of env.State): what eval.main runs before the policy acts, so that the objects come to rest."""
+    import jax
+    import jax.numpy as jnp
+
+    from eval.rollout import WAIT_ACTION
+
+    if steps < 0:
+        raise ValueError(f"settle steps must be >= 0, got {steps}")
+    action = jnp.broadcast_to(jnp.asarray(WAIT_ACTION, jnp.float32), (env.num_worlds, len(WAIT_ACTION)))
+    step = jax.vmap(env.step)
+    return jax.jit(lambda s: jax.lax.scan(lambda c, _: (step(c, action), None), s, None, length=steps)[0])(states)
+
+
 def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, substep: str = "split",
             solver: dict | None = None, profile: str | None = None, render_cache: bool = True,
-            groups: int = 1, streams: bool = False, hlo_out: str | None = None) -> dict:
+            groups: int = 1, streams: bool = False, hlo_out: str | None = None, settle_steps: int = 0) -> dict:
     """One timed rollout (after a compiling one); profile: a directory for a jax.profiler trace of a
     third rollout (warp's kernels show by name: python -m bench.profile_summary DIR --calls 1).
 
@@ -80,6 +98,11 @@ def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, s
     build_s = time.perf_counter() - t0
     states = tuple(jax.jit(jax.vmap(e.reset))(jnp.arange(g * per_group, (g + 1) * per_group) % e.num_init_states)
                    for g, e in enumerate(envs))
+    settle_s = 0.0
+    if settle_steps:  # the protocol's wait steps, untimed: the timed rollout starts from objects at rest
+        t0 = time.perf_counter()
+        states = jax.block_until_ready(tuple(settle(e, s, settle_steps) for e, s in zip(envs, states)))
+        settle_s = time.perf_counter() - t0
     actions = jax.random.uniform(jax.random.PRNGKey(0), (steps, groups, per_group, ACTION_DIM), minval=-1.0,
                                  maxval=1.0)
 
@@ -129,7 +152,7 @@ def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, s
             "cameras": list(env.cameras) if render else [], "render_cache": render_cache if render else None,
             "static_cached_cameras": list(cached),
             "image_size": image_size if render else None,
-            "steps": steps, "seconds": seconds,
+            "steps": steps, "settle_steps": settle_steps, "settle_s": settle_s, "seconds": seconds,
             "env_steps_per_s": num_worlds * steps / seconds, "ms_per_control_step": 1e3 * seconds / steps,
             "first_call_s": compile_s, "build_s": build_s, "device": str(jax.devices()[0]),
             "peak_contacts_per_world": float(contacts.max()) / per_group, "contact_buffer_per_world":
@@ -155,6 +178,10 @@ def main() -> None:
     p.add_argument("--worlds", default="64,512,2048")
     p.add_argument("--image-size", type=int, default=128)
     p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--settle-steps", type=int, default=0,
+                   help="control steps of LIBERO's no-op before the timed rollouts, untimed (eval.main's "
+                        "wait steps: 10), so that they start with the objects at rest (island sleeping has "
+                        "them asleep by then)")
     p.add_argument("--physics-only", action="store_true", help="also measure without rendering")
     p.add_argument("--no-render", action="store_true", help="measure only without rendering")
     p.add_argument("--substep", default="split", help="split, forward_step, or a comma list of them")
@@ -183,6 +210,8 @@ def main() -> None:
     scene = load_scene_dir(os.path.expanduser(args.scene_dir)) if args.scene_dir else load_scene(args.suite, args.task)
     results = []
     modes = args.substep.split(",")
+    if args.settle_steps < 0:
+        p.error(f"--settle-steps must be >= 0, got {args.settle_steps}")
     if not set(modes) <= set(SUBSTEP_MODES):
         p.error(f"--substep: each of {args.substep!r} must be one of {SUBSTEP_MODES}")
     solvers = [dict(s, constraints_per_world=n) for s in solver_grid(p, args) for n in args.constraints_per_world]
@@ -218,7 +247,7 @@ def main() -> None:
         try:
             r = measure(scene, num_worlds, args.image_size, args.steps, render, mode, solver,
                         profile, render_cache=cache, groups=groups,
-                        streams=streams, hlo_out=hlo)
+                        streams=streams, hlo_out=hlo, settle_steps=args.settle_steps)
         except Exception as e:  # record and go on: a larger batch may not fit
             r = {"worlds": num_worlds, "groups": groups, "streams": streams, "render": render,
                  "render_cache": cache, "substep": mode, "solver_kwargs": solver,
