@@ -207,11 +207,11 @@ def main() -> None:
     from svla_jax.sim.env import SUBSTEP_MODES
     from svla_jax.sim.scene import load_scene, load_scene_dir
 
+    if args.settle_steps < 0:
+        p.error(f"--settle-steps must be >= 0, got {args.settle_steps}")
     scene = load_scene_dir(os.path.expanduser(args.scene_dir)) if args.scene_dir else load_scene(args.suite, args.task)
     results = []
     modes = args.substep.split(",")
-    if args.settle_steps < 0:
-        p.error(f"--settle-steps must be >= 0, got {args.settle_steps}")
     if not set(modes) <= set(SUBSTEP_MODES):
         p.error(f"--substep: each of {args.substep!r} must be one of {SUBSTEP_MODES}")
     solvers = [dict(s, constraints_per_world=n) for s in solver_grid(p, args) for n in args.constraints_per_world]
