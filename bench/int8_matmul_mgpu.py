@@ -22,7 +22,7 @@ Measured on an H200 (2026-12-23, docs/BENCHMARKS.md): no config beats cuBLAS's b
 does not use it, and nothing stores weights in its [N, K] layout. At 128 rows a weight-only int8 GEMM does
 256 FLOPs per byte it reads, so at the H100's 3.35 TB/s it would have to run the tensor cores at 87% of
 their peak; this kernel reaches about 21% (qkv_proj, its transposes included).
-Hopper (sm_90a) only. `tests/test_int8_matmul_mgpu.py` lowers it on a CPU (the Mosaic GPU module is
+Hopper (sm_90a) only. `tests/test_bench_int8_mgpu.py` lowers it on a CPU (the Mosaic GPU module is
 built, shared memory checked); only a GPU runs it.
 """
 from __future__ import annotations
