@@ -234,6 +234,8 @@ case "$part" in
     # SIM_JACOBIAN: constraint Jacobian layouts, comma list (default: the scene's, auto = sparse), e.g. dense,auto
     # SIM_SLEEP: MuJoCo island sleeping, comma list of on/off (default: the scene's, off), e.g. on,off: bodies at
     # rest drop out of the solve (CPU, 8 worlds, settled objects: 270 -> 48 constraint rows, 625 -> 13 contacts)
+    # SIM_MESH_BVH: the renderer's mesh BVH builders, comma list (default: mujoco_warp's cuBQL), e.g. default,sah;
+    # SIM_RENDER_BLOCK_DIM: the render megakernel's threads per block, comma list (0: mujoco_warp's 64), e.g. 64,128
     # SIM_STEPS: control steps per timed rollout (default 10); SIM_SETTLE: untimed no-op steps before it
     # (eval.main's wait steps are 10: the objects at rest, asleep with SIM_SLEEP=on, as when a policy acts)
     # SIM_WORLDS / SIM_SOLVERS / SIM_TIMEOUT fit it to the device time left (the first pairs measure first)
@@ -241,6 +243,7 @@ case "$part" in
       --image-size 128 --steps "${SIM_STEPS:-10}" --settle-steps "${SIM_SETTLE:-0}" --substep split \
       --solver "${SIM_SOLVERS:-default,fast}" --physics-only \
       --render-cache "${SIM_RENDER_CACHE:-on,off}" --constraints-per-world "${SIM_NJMAX:-1024}" \
+      --mesh-bvh "${SIM_MESH_BVH:-default}" --render-block-dim "${SIM_RENDER_BLOCK_DIM:-0}" \
       ${SIM_LS_ITERATIONS:+--ls-iterations "$SIM_LS_ITERATIONS"} \
       ${SIM_JACOBIAN:+--jacobian "$SIM_JACOBIAN"} ${SIM_SLEEP:+--sleep "$SIM_SLEEP"} \
       --groups "${SIM_GROUPS:-1}" --streams "${SIM_STREAMS:-off}" ${SIM_HLO:+--hlo-dir /root/hlo} \

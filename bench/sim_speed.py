@@ -12,6 +12,8 @@ H100 or H200, docs/BENCHMARKS.md).
 `--physics-only` adds the same rollout without rendering after the rendered ones; `--no-render`
 measures only that. `--render-cache on,off` measures the rendered rollouts with and without the
 static background cache of world-fixed cameras (svla_jax/sim/render.py; on by default).
+`--mesh-bvh default,sah` and `--render-block-dim 0,128` time the renderer's mesh BVH builder (mujoco_warp's
+cuBQL against Warp's host SAH) and the render megakernel's threads per block; neither changes an image.
 `--substep split|forward_step` picks Env's physics substep (default split:
 step1 -> ctrl -> step2; forward_step: ctrl -> mjx.step -> mjx.forward); a comma list, e.g.
 `--substep split,forward_step`, measures each world count in each mode back to back.
@@ -73,7 +75,8 @@ def settle(env, states, steps: int):
 
 def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, substep: str = "split",
             solver: dict | None = None, profile: str | None = None, render_cache: bool = True,
-            groups: int = 1, streams: bool = False, hlo_out: str | None = None, settle_steps: int = 0) -> dict:
+            groups: int = 1, streams: bool = False, hlo_out: str | None = None, settle_steps: int = 0,
+            mesh_bvh: str | None = None, render_block_dim: int | None = None) -> dict:
     """One timed rollout (after a compiling one); profile: a directory for a jax.profiler trace of a
     third rollout (warp's kernels show by name: python -m bench.profile_summary DIR --calls 1).
 
@@ -91,7 +94,8 @@ def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, s
     per_group = num_worlds // groups
     t0 = time.perf_counter()
     envs = [Env(scene, num_worlds=per_group, image_size=image_size, substep=substep, render_cache=render_cache,
-                **(solver or {})) for _ in range(groups)]
+                render_mesh_bvh=mesh_bvh, render_block_dim=render_block_dim, **(solver or {}))
+            for _ in range(groups)]
     env = envs[0]
     renderers = [e.renderer() for e in envs] if render else []  # each group's, built before the trace
     cached = renderers[0].cached_cameras if render else ()
@@ -150,6 +154,8 @@ def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, s
             "solver_niter_max": int(niter.max()), "solver_niter_mean": float(niter.mean()),
             "solver_niter_at_cap": float((niter >= env.solver["iterations"]).mean()),
             "cameras": list(env.cameras) if render else [], "render_cache": render_cache if render else None,
+            "render_mesh_bvh": (mesh_bvh or "mujoco_warp's") if render else None,
+            "render_block_dim": renderers[0].block_dim if render else None,
             "static_cached_cameras": list(cached),
             "image_size": image_size if render else None,
             "steps": steps, "settle_steps": settle_steps, "settle_s": settle_s, "seconds": seconds,
@@ -186,6 +192,11 @@ def main() -> None:
     p.add_argument("--no-render", action="store_true", help="measure only without rendering")
     p.add_argument("--substep", default="split", help="split, forward_step, or a comma list of them")
     p.add_argument("--render-cache", default="on", help="on, off, or on,off: render.CameraRenderer's cache_static")
+    p.add_argument("--mesh-bvh", default="default",
+                   help="comma list of render.MESH_BVH_CONSTRUCTORS and default (mujoco_warp's, cuBQL): the "
+                        "renderer's mesh BVH builder, e.g. default,sah")
+    p.add_argument("--render-block-dim", type=comma_list(int), default=[0],
+                   help="comma list of the render megakernel's threads per block (0: mujoco_warp's, 64), e.g. 64,128")
     p.add_argument("--constraints-per-world", type=comma_list(int), default=[1024],
                    help="Env's constraint-row buffer per world (MJX-warp's njmax), comma list; rows past it "
                         "are dropped: buffer_overflow_worlds counts the worlds that lost some (the "
@@ -218,6 +229,16 @@ def main() -> None:
     caches = args.render_cache.split(",")
     if not set(caches) <= {"on", "off"}:
         p.error(f"--render-cache: each of {args.render_cache!r} must be on or off")
+    from svla_jax.sim.render import MESH_BVH_CONSTRUCTORS
+
+    mesh_bvhs = [None if b == "default" else b for b in args.mesh_bvh.split(",")]
+    if not set(mesh_bvhs) <= {None, *MESH_BVH_CONSTRUCTORS}:
+        p.error(f"--mesh-bvh: each of {args.mesh_bvh!r} must be default or one of {MESH_BVH_CONSTRUCTORS}")
+    bad = [b for b in args.render_block_dim if b and (b % 32 or not 32 <= b <= 1024)]
+    if bad:
+        p.error(f"--render-block-dim: {bad} must be 0 or a multiple of 32 in [32, 1024]")
+    # (cache, mesh BVH, block dim) of each rendered rollout
+    render_settings = [(c == "on", b, d or None) for c in caches for b in mesh_bvhs for d in args.render_block_dim]
     worlds = [int(w) for w in args.worlds.split(",")]
     stream_modes = args.streams.split(",")
     if not set(stream_modes) <= {"on", "off"}:
@@ -228,14 +249,14 @@ def main() -> None:
     # (groups, streams): one group has no other stream to run beside
     splits = list(dict.fromkeys((g, g > 1 and s == "on") for g in args.groups for s in stream_modes))
     # rendered rollouts (each world count with every cache setting back to back), then physics only
-    plan = [] if args.no_render else [(w, True, c == "on", mode, solver, split) for w in worlds for c in caches
+    plan = [] if args.no_render else [(w, True, rs, mode, solver, split) for w in worlds for rs in render_settings
                                       for mode in modes for solver in solvers for split in splits]
     if args.physics_only or args.no_render:
-        plan += [(w, False, True, mode, solver, split) for w in worlds for mode in modes for solver in solvers
-                 for split in splits]
+        plan += [(w, False, (True, None, None), mode, solver, split) for w in worlds for mode in modes
+                 for solver in solvers for split in splits]
     if args.hlo_dir:
         os.makedirs(args.hlo_dir, exist_ok=True)
-    for num_worlds, render, cache, mode, solver, (groups, streams) in plan:
+    for num_worlds, render, (cache, mesh_bvh, block_dim), mode, solver, (groups, streams) in plan:
         t0 = time.perf_counter()
         label = f"w{num_worlds}_g{groups}_{'streams' if streams else 'serial'}"
         hlo = os.path.join(args.hlo_dir, f"{label}.hlo") if args.hlo_dir and render else None
@@ -247,10 +268,12 @@ def main() -> None:
         try:
             r = measure(scene, num_worlds, args.image_size, args.steps, render, mode, solver,
                         profile, render_cache=cache, groups=groups,
-                        streams=streams, hlo_out=hlo, settle_steps=args.settle_steps)
+                        streams=streams, hlo_out=hlo, settle_steps=args.settle_steps, mesh_bvh=mesh_bvh,
+                        render_block_dim=block_dim)
         except Exception as e:  # record and go on: a larger batch may not fit
             r = {"worlds": num_worlds, "groups": groups, "streams": streams, "render": render,
-                 "render_cache": cache, "substep": mode, "solver_kwargs": solver,
+                 "render_cache": cache, "render_mesh_bvh": mesh_bvh, "render_block_dim": block_dim,
+                 "substep": mode, "solver_kwargs": solver,
                  "error": f"{type(e).__name__}: {e}"[:2000]}
         r["wall_s"] = time.perf_counter() - t0
         results.append(r)

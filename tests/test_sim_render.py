@@ -182,6 +182,40 @@ def test_render_contexts_share_their_textures(env):
     assert all(a is b for a, b in zip(full, moving))
 
 
+def test_sah_mesh_bvhs_and_another_block_size_give_the_same_images(env, reset, render):
+    """Warp's SAH mesh BVHs (shared by the renderer's three contexts) and 128 threads per block of the render
+    megakernel find the surfaces mujoco_warp's cuBQL trees and 64 threads find: the images equal the
+    default renderer's bit for bit, after steps that move the arm."""
+    import gc
+
+    from svla_jax.sim.env import ACTION_DIM
+    from svla_jax.sim.render import CameraRenderer
+
+    tuned = CameraRenderer(env.mj_model, env.mx, 2, SIZE, env.cameras, mesh_bvh="sah", block_dim=128)
+    assert (tuned.mesh_bvh, tuned.block_dim, env.renderer().block_dim) == ("sah", 128, 64)
+    meshes = [p.context.mesh_registry for p in (tuned._full, tuned._moving)]
+    assert len(meshes[0]) == env.mj_model.nmesh > 0 and list(meshes[0]) == list(meshes[1])  # the same wp.Mesh ids
+    step = jax.jit(jax.vmap(env.step))
+    states = reset(jnp.arange(2))
+    for _ in range(2):
+        states = step(states, jnp.full((2, ACTION_DIM), 0.5))
+    np.testing.assert_array_equal(np.asarray(jax.jit(tuned.render)(states.data)), np.asarray(render(states)))
+    del tuned
+    gc.collect()
+
+
+def test_bad_render_settings_are_errors(env):
+    from svla_jax.sim.env import Env
+    from svla_jax.sim.render import CameraRenderer
+
+    with pytest.raises(ValueError, match="render_mesh_bvh must be one of .*'sah'.* got 'fast'"):
+        Env(env.scene, num_worlds=1, image_size=SIZE, render_mesh_bvh="fast")
+    with pytest.raises(ValueError, match="mesh_bvh must be one of"):
+        CameraRenderer(env.mj_model, env.mx, 2, SIZE, mesh_bvh="bvh")
+    with pytest.raises(ValueError, match="multiple of 32 in \\[32, 1024\\], got 100"):
+        CameraRenderer(env.mj_model, env.mx, 2, SIZE, block_dim=100)
+
+
 def test_static_background_cache_is_skipped_where_it_would_not_be_exact(env):
     from svla_jax.sim.render import fixed_cameras, static_cache_blocker
 

@@ -183,10 +183,17 @@ class Env:
                  cameras: tuple = ("agentview", "robot0_eye_in_hand"), protocol_flip: bool = True,
                  substep: str = "split", solver: str = "default", solver_iterations: int | None = None,
                  ls_iterations: int | None = None, tolerance: float | None = None, jacobian: str | None = None,
-                 sleep: bool | None = None, render_cache: bool = True):
+                 sleep: bool | None = None, render_cache: bool = True, render_mesh_bvh: str | None = None,
+                 render_block_dim: int | None = None):
         release_dropped_envs()
         self.scene = scene
         self.render_cache = bool(render_cache)  # render.CameraRenderer's cache_static
+        # render.CameraRenderer's mesh_bvh / block_dim: how fast rays find their surface, not which one
+        from svla_jax.sim.render import MESH_BVH_CONSTRUCTORS
+
+        if render_mesh_bvh is not None and render_mesh_bvh not in MESH_BVH_CONSTRUCTORS:
+            raise ValueError(f"render_mesh_bvh must be one of {MESH_BVH_CONSTRUCTORS} or None, got {render_mesh_bvh!r}")
+        self.render_mesh_bvh, self.render_block_dim = render_mesh_bvh, render_block_dim
         self.image_size, self.cameras, self.protocol_flip = int(image_size), tuple(cameras), bool(protocol_flip)
         self._renderer = None  # CameraRenderer, created on first render (builds warp BVHs and textures)
         self.meta = scene.meta
@@ -323,7 +330,8 @@ class Env:
             # `env = make_env(...)` again: the old env was still referenced while this one was built
             release_dropped_envs()
             self._renderer = CameraRenderer(self.mj_model, self.mx, self.num_worlds, self.image_size,
-                                            self.cameras, self.protocol_flip, cache_static=self.render_cache)
+                                            self.cameras, self.protocol_flip, cache_static=self.render_cache,
+                                            mesh_bvh=self.render_mesh_bvh, block_dim=self.render_block_dim)
         return self._renderer
 
     def render(self, state: State) -> jnp.ndarray:

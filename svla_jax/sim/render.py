@@ -124,6 +124,61 @@ def _shared_textures():
         render_util.create_warp_texture = build
 
 
+# Mesh BVH builders for the render contexts: Warp's host SAH builder (the best trees for ray queries, built
+# once per mesh at construction; all of LIBERO-Spatial task 0's 79 meshes in 0.2 s) or the GPU cuBQL builder
+# that mujoco_warp's create_render_context uses. The tree does not change which surface a ray hits.
+MESH_BVH_CONSTRUCTORS = ("sah", "cubql", "lbvh", "median")
+
+
+@contextlib.contextmanager
+def _mesh_bvhs(wanted: str | None):
+    """Render contexts created inside build their mesh BVHs with the `wanted` constructor (None: mujoco_warp's choice)
+    and share one BVH of each mesh whose vertices and faces are equal.
+
+    Meshes are static (the BVH is in the mesh's own frame) and only read by the ray queries, so the three
+    contexts of a cached renderer can hold the same wp.Mesh objects. Other mujoco_warp versions, without
+    this private function, build their own as before.
+    """
+    try:
+        from mujoco.mjx.third_party.mujoco_warp._src import bvh as warp_bvh
+        build = warp_bvh.build_mesh_bvh
+    except (ImportError, AttributeError):
+        yield
+        return
+    made = {}  # mesh id -> [(vertices, faces, (wp.Mesh, half extents))]
+
+    def shared(mjm, meshid, constructor=None, leaf_size=2):  # build_mesh_bvh's signature
+        vert = mjm.mesh_vert[mjm.mesh_vertadr[meshid]:mjm.mesh_vertadr[meshid] + mjm.mesh_vertnum[meshid]]
+        face = mjm.mesh_face[mjm.mesh_faceadr[meshid]:mjm.mesh_faceadr[meshid] + mjm.mesh_facenum[meshid]]
+        for known_vert, known_face, result in made.get(int(meshid), []):
+            if np.array_equal(known_vert, vert) and np.array_equal(known_face, face):
+                return result
+        result = build(mjm, meshid, constructor=wanted or constructor or "sah", leaf_size=leaf_size)
+        made.setdefault(int(meshid), []).append((vert.copy(), face.copy(), result))
+        return result
+
+    warp_bvh.build_mesh_bvh = shared
+    try:
+        yield
+    finally:
+        warp_bvh.build_mesh_bvh = build
+
+
+def with_render_block_dim(mx, block_dim: int | None):
+    """`mx` whose render megakernel launches with `block_dim` threads per block (None: mx unchanged).
+
+    A launch setting only: every pixel is computed the same way. Warp compiles the megakernel once per
+    block size."""
+    if block_dim is None:
+        return mx
+    if int(block_dim) != block_dim or not 32 <= block_dim <= 1024 or block_dim % 32:
+        raise ValueError(f"render block_dim must be a multiple of 32 in [32, 1024], got {block_dim!r}")
+    import dataclasses
+
+    impl = mx._impl
+    return mx.replace(_impl=impl.replace(block_dim=dataclasses.replace(impl.block_dim, render=int(block_dim))))
+
+
 def _prebuild_render_kernel(warp_context, mj_model) -> None:
     """Build the context's render megakernel now, on the caller's thread.
 
@@ -166,12 +221,16 @@ class CameraRenderer:
 
     mj_model: the scene's mujoco.MjModel; mx: its mjx.Model (impl='warp');
     num_worlds: B, the leading axis of every Data given to `render`; image_size: H = W in pixels;
-    cache_static: trace the static geoms once for world-fixed cameras (module docstring).
+    cache_static: trace the static geoms once for world-fixed cameras (module docstring);
+    mesh_bvh: the mesh BVH builder, one of MESH_BVH_CONSTRUCTORS (None: mujoco_warp's, cuBQL);
+    block_dim: threads per block of the render megakernel (None: mujoco_warp's, 64). Neither changes
+    which surface a ray hits, only how fast it is found.
     """
 
     def __init__(self, mj_model, mx, num_worlds: int, image_size: int,
                  cameras: Sequence[str] = ("agentview", "robot0_eye_in_hand"), protocol_flip: bool = True,
-                 use_shadows: bool = False, cache_static: bool = True):
+                 use_shadows: bool = False, cache_static: bool = True, mesh_bvh: str | None = None,
+                 block_dim: int | None = None):
         import mujoco
 
         if int(image_size) < 1:
@@ -183,7 +242,10 @@ class CameraRenderer:
         if missing or not cameras:
             raise ValueError(f"cameras {list(cameras)}: {missing or 'none given'} not in the scene; "
                              f"the scene's cameras are {names}")
-        self.mx = mx
+        if mesh_bvh is not None and mesh_bvh not in MESH_BVH_CONSTRUCTORS:
+            raise ValueError(f"mesh_bvh must be one of {MESH_BVH_CONSTRUCTORS} or None, got {mesh_bvh!r}")
+        self.mx = with_render_block_dim(mx, block_dim)
+        self.mesh_bvh, self.block_dim = mesh_bvh, self.mx._impl.block_dim.render
         self.num_worlds, self.image_size = int(num_worlds), int(image_size)
         self.cameras, self.protocol_flip = tuple(cameras), bool(protocol_flip)
         self._use_shadows = bool(use_shadows)
@@ -199,7 +261,7 @@ class CameraRenderer:
         self.cached_cameras = tuple(fixed) if self.cache_blocker is None else ()
         traced = tuple(c for c in self.cameras if c not in self.cached_cameras)
 
-        with _shared_textures():
+        with _shared_textures(), _mesh_bvhs(mesh_bvh):
             self._full = (self._make_pass(mj_model, traced, VISUAL_GEOM_GROUPS, self.num_worlds, depth=False)
                           if traced else None)
             self._moving = self._background = None
