@@ -10,6 +10,7 @@
 #   bash bench/gpu_run.sh int8-gemm  # issue 7 weight-only int8 GEMMs at the LLM's batch-1 shapes (bench/int8_matmul.py)
 #   bash bench/gpu_run.sh train   # issue 5 train step: JAX full pipeline and LLM alone, each with its PEFT reference
 #   bash bench/gpu_run.sh sim     # issue 6 MJX env-steps/s at 64/512/2048 worlds, default vs fast solver
+#   bash bench/gpu_run.sh render  # issue 6 the two-camera render alone at 2048 worlds: mesh BVH builders x block sizes
 #   bash bench/gpu_run.sh eval    # closed-loop `python -m eval.main` on the bundle's scene (LIBERO-Spatial task 0),
 #                                 # 50 trials at the protocol's 256 px and step limit, per solver preset; the
 #                                 # checkpoint travels in carry (EVAL_CHECKPOINT, default runs/demo/run: `make demo`)
@@ -271,6 +272,16 @@ case "$part" in
       echo "warp cache: $(du -sh "$cache" | cut -f1) as $(du -ch "$OUT"/warp_cache.tar.xz* | tail -1 | cut -f1) packed" >> "$OUT/status.txt"
     fi
     ;;
+  render)  # the render alone at 2048 worlds (bench/render_speed.py): the default cached renderer, the full trace,
+    # and cached ones with RENDER_MESH_BVH x RENDER_BLOCK_DIM (default default,sah x 0,128: mujoco_warp's cuBQL
+    # mesh BVHs or Warp's SAH ones, 64 or 128 threads per block), timed in alternation, with their pixel diffs
+    export MUJOCO_GL=egl XLA_PYTHON_CLIENT_PREALLOCATE=false
+    timeout "${RENDER_TIMEOUT:-420}" python -m bench.render_speed --scene-dir "$SCENE" \
+      --worlds "${RENDER_WORLDS:-2048}" --image-size 128 --rounds "${RENDER_ROUNDS:-5}" --repeats 3 \
+      --mesh-bvh "${RENDER_MESH_BVH:-default,sah}" --block-dim "${RENDER_BLOCK_DIM:-0,128}" \
+      --out "$OUT/render_speed.json" > "$OUT/render_speed.log" 2>&1
+    echo "render_speed exit $?" >> "$OUT/status.txt"
+    ;;
   eval)
     export MUJOCO_GL=egl
     # eval.main reads <sim-cache>/<suite>/<task>/: the bundle's one entry (gpu_install.sh) under that layout
@@ -294,7 +305,7 @@ case "$part" in
     # the pictures and summaries of every run as one file (the call returns at most 8)
     tar cf "$OUT/eval.tar" -C /root/eval . 2>/dev/null
     ;;
-  *) echo "usage: bash bench/gpu_run.sh {latency|latency-probe|train|sim-warm|sim|eval}" >&2; exit 2 ;;
+  *) echo "usage: bash bench/gpu_run.sh {latency|latency-probe|int8-gemm|train|sim-warm|sim|render|eval}" >&2; exit 2 ;;
 esac
 tail -n 5 "$OUT"/*.log
 cat "$OUT/status.txt"

@@ -10,6 +10,13 @@ default) and with `cache_static=False` (every geom traced at every call). The tw
 alternation, `--rounds` times each, `--repeats` synchronised calls per round; each result records the
 median call time of each, the speed-up, and the number of pixels in which the two images differ
 (0 expected: the cache is exact).
+
+`--mesh-bvh default,sah --block-dim 0,128` adds cached renderers with those render settings (the mesh BVH
+builder and the megakernel's threads per block, render.CameraRenderer's mesh_bvh / block_dim; default and
+0 are mujoco_warp's cuBQL and 64), timed in the same alternation; `variants` records each one's median and
+its pixels that differ from the default cached renderer's (0 expected: neither setting changes an image).
+
+    python -m bench.render_speed --scene-dir /root/scene/00 --worlds 2048 --mesh-bvh default,sah --block-dim 0,128
 """
 from __future__ import annotations
 
@@ -24,7 +31,13 @@ from svla_jax.sim import cpu_flags  # imports jax but starts no backend
 cpu_flags.apply()  # MJX on the CPU, before JAX starts a backend
 
 
-def measure(scene, num_worlds: int, image_size: int, steps: int, rounds: int, repeats: int) -> dict:
+def variant_name(mesh_bvh: str | None, block_dim: int | None) -> str:
+    return f"cached_{mesh_bvh or 'default'}_bd{block_dim or 64}"
+
+
+def measure(scene, num_worlds: int, image_size: int, steps: int, rounds: int, repeats: int,
+            variants: tuple = ()) -> dict:
+    """variants: (mesh_bvh or None, block_dim or None) pairs of further cached renderers."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -40,6 +53,10 @@ def measure(scene, num_worlds: int, image_size: int, steps: int, rounds: int, re
         states = step(states, actions)
     renderers = {"cached": env.renderer(),
                  "full": CameraRenderer(env.mj_model, env.mx, num_worlds, image_size, env.cameras, cache_static=False)}
+    for mesh_bvh, block_dim in variants:
+        if (mesh_bvh, block_dim) != (None, None):
+            renderers[variant_name(mesh_bvh, block_dim)] = CameraRenderer(
+                env.mj_model, env.mx, num_worlds, image_size, env.cameras, mesh_bvh=mesh_bvh, block_dim=block_dim)
     calls = {name: jax.jit(r.render) for name, r in renderers.items()}
     images = {name: np.asarray(call(states.data)) for name, call in calls.items()}  # compiles
     times = {name: [] for name in calls}
@@ -56,6 +73,9 @@ def measure(scene, num_worlds: int, image_size: int, steps: int, rounds: int, re
             "cache_blocker": renderers["cached"].cache_blocker,
             "ms_cached": 1e3 * median["cached"], "ms_full": 1e3 * median["full"],
             "speedup": median["full"] / median["cached"], "calls_each": rounds * repeats,
+            "variants": {name: {"ms": 1e3 * median[name], "speedup_vs_cached": median["cached"] / median[name],
+                                "differing_pixels_vs_cached": int(np.any(images[name] != images["cached"], -1).sum())}
+                         for name in renderers if name.startswith("cached_")},
             "differing_pixels_per_camera": differ.sum(axis=(0, 2, 3)).tolist(),
             "pixels_per_camera": num_worlds * image_size * image_size,
             "device": str(jax.devices()[0])}
@@ -71,8 +91,25 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=3, help="random control steps before rendering")
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--mesh-bvh", default="default",
+                   help="comma list of render.MESH_BVH_CONSTRUCTORS and default (mujoco_warp's cuBQL)")
+    p.add_argument("--block-dim", default="0", help="comma list of render megakernel threads per block (0: 64)")
     p.add_argument("--out", default="render_speed.json")
     args = p.parse_args()
+
+    from svla_jax.sim.render import check_block_dim, check_mesh_bvh
+
+    mesh_bvhs = [None if b == "default" else b for b in args.mesh_bvh.split(",")]
+    try:
+        block_dims = [int(d) or None for d in args.block_dim.split(",")]
+        for b in mesh_bvhs:
+            check_mesh_bvh(b)
+        for d in block_dims:
+            check_block_dim(d)
+    except ValueError as e:
+        p.error(f"--mesh-bvh {args.mesh_bvh!r} / --block-dim {args.block_dim!r}: {e} "
+                "(default / 0: mujoco_warp's)")
+    variants = [(b, d) for b in mesh_bvhs for d in block_dims]
 
     from svla_jax.sim.scene import load_scene, load_scene_dir
 
@@ -80,7 +117,7 @@ def main() -> None:
               [load_scene(suite, args.task) for suite in args.suites.split(",")])
     results = []
     for scene in scenes:
-        r = measure(scene, args.worlds, args.image_size, args.steps, args.rounds, args.repeats)
+        r = measure(scene, args.worlds, args.image_size, args.steps, args.rounds, args.repeats, tuple(variants))
         results.append(r)
         pathlib.Path(args.out).write_text(json.dumps({"results": results}, indent=1))
         print(json.dumps(r), flush=True)

@@ -216,10 +216,19 @@ def main() -> None:
     args = p.parse_args()
 
     from svla_jax.sim.env import SUBSTEP_MODES
+    from svla_jax.sim.render import check_block_dim, check_mesh_bvh
     from svla_jax.sim.scene import load_scene, load_scene_dir
 
     if args.settle_steps < 0:
         p.error(f"--settle-steps must be >= 0, got {args.settle_steps}")
+    mesh_bvhs = [None if b == "default" else b for b in args.mesh_bvh.split(",")]
+    try:
+        for b in mesh_bvhs:
+            check_mesh_bvh(b)
+        for d in args.render_block_dim:
+            check_block_dim(d or None)
+    except ValueError as e:
+        p.error(f"--mesh-bvh {args.mesh_bvh!r} / --render-block-dim: {e} (default / 0: mujoco_warp's)")
     scene = load_scene_dir(os.path.expanduser(args.scene_dir)) if args.scene_dir else load_scene(args.suite, args.task)
     results = []
     modes = args.substep.split(",")
@@ -229,14 +238,6 @@ def main() -> None:
     caches = args.render_cache.split(",")
     if not set(caches) <= {"on", "off"}:
         p.error(f"--render-cache: each of {args.render_cache!r} must be on or off")
-    from svla_jax.sim.render import MESH_BVH_CONSTRUCTORS
-
-    mesh_bvhs = [None if b == "default" else b for b in args.mesh_bvh.split(",")]
-    if not set(mesh_bvhs) <= {None, *MESH_BVH_CONSTRUCTORS}:
-        p.error(f"--mesh-bvh: each of {args.mesh_bvh!r} must be default or one of {MESH_BVH_CONSTRUCTORS}")
-    bad = [b for b in args.render_block_dim if b and (b % 32 or not 32 <= b <= 1024)]
-    if bad:
-        p.error(f"--render-block-dim: {bad} must be 0 or a multiple of 32 in [32, 1024]")
     # (cache, mesh BVH, block dim) of each rendered rollout
     render_settings = [(c == "on", b, d or None) for c in caches for b in mesh_bvhs for d in args.render_block_dim]
     worlds = [int(w) for w in args.worlds.split(",")]

@@ -208,8 +208,10 @@ def test_bad_render_settings_are_errors(env):
     from svla_jax.sim.env import Env
     from svla_jax.sim.render import CameraRenderer
 
-    with pytest.raises(ValueError, match="render_mesh_bvh must be one of .*'sah'.* got 'fast'"):
+    with pytest.raises(ValueError, match="mesh_bvh must be one of .*'sah'.* got 'fast'"):
         Env(env.scene, num_worlds=1, image_size=SIZE, render_mesh_bvh="fast")
+    with pytest.raises(ValueError, match="got 48"):  # at construction, not at the first render
+        Env(env.scene, num_worlds=1, image_size=SIZE, render_block_dim=48)
     with pytest.raises(ValueError, match="mesh_bvh must be one of"):
         CameraRenderer(env.mj_model, env.mx, 2, SIZE, mesh_bvh="bvh")
     with pytest.raises(ValueError, match="multiple of 32 in \\[32, 1024\\], got 100"):

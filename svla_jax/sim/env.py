@@ -189,10 +189,10 @@ class Env:
         self.scene = scene
         self.render_cache = bool(render_cache)  # render.CameraRenderer's cache_static
         # render.CameraRenderer's mesh_bvh / block_dim: how fast rays find their surface, not which one
-        from svla_jax.sim.render import MESH_BVH_CONSTRUCTORS
+        from svla_jax.sim.render import check_block_dim, check_mesh_bvh
 
-        if render_mesh_bvh is not None and render_mesh_bvh not in MESH_BVH_CONSTRUCTORS:
-            raise ValueError(f"render_mesh_bvh must be one of {MESH_BVH_CONSTRUCTORS} or None, got {render_mesh_bvh!r}")
+        check_mesh_bvh(render_mesh_bvh)  # here, not at the first render
+        check_block_dim(render_block_dim)
         self.render_mesh_bvh, self.render_block_dim = render_mesh_bvh, render_block_dim
         self.image_size, self.cameras, self.protocol_flip = int(image_size), tuple(cameras), bool(protocol_flip)
         self._renderer = None  # CameraRenderer, created on first render (builds warp BVHs and textures)

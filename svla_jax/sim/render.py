@@ -164,15 +164,26 @@ def _mesh_bvhs(wanted: str | None):
         warp_bvh.build_mesh_bvh = build
 
 
+def check_mesh_bvh(mesh_bvh: str | None) -> None:
+    """A ValueError naming the choices unless `mesh_bvh` is one of MESH_BVH_CONSTRUCTORS or None."""
+    if mesh_bvh is not None and mesh_bvh not in MESH_BVH_CONSTRUCTORS:
+        raise ValueError(f"mesh_bvh must be one of {MESH_BVH_CONSTRUCTORS} or None, got {mesh_bvh!r}")
+
+
+def check_block_dim(block_dim: int | None) -> None:
+    """A ValueError unless `block_dim` is None or a multiple of 32 in [32, 1024] (a CUDA block of whole warps)."""
+    if block_dim is not None and (int(block_dim) != block_dim or not 32 <= block_dim <= 1024 or block_dim % 32):
+        raise ValueError(f"render block_dim must be a multiple of 32 in [32, 1024], got {block_dim!r}")
+
+
 def with_render_block_dim(mx, block_dim: int | None):
     """`mx` whose render megakernel launches with `block_dim` threads per block (None: mx unchanged).
 
     A launch setting only: every pixel is computed the same way. Warp compiles the megakernel once per
     block size."""
+    check_block_dim(block_dim)
     if block_dim is None:
         return mx
-    if int(block_dim) != block_dim or not 32 <= block_dim <= 1024 or block_dim % 32:
-        raise ValueError(f"render block_dim must be a multiple of 32 in [32, 1024], got {block_dim!r}")
     import dataclasses
 
     impl = mx._impl
@@ -242,8 +253,7 @@ class CameraRenderer:
         if missing or not cameras:
             raise ValueError(f"cameras {list(cameras)}: {missing or 'none given'} not in the scene; "
                              f"the scene's cameras are {names}")
-        if mesh_bvh is not None and mesh_bvh not in MESH_BVH_CONSTRUCTORS:
-            raise ValueError(f"mesh_bvh must be one of {MESH_BVH_CONSTRUCTORS} or None, got {mesh_bvh!r}")
+        check_mesh_bvh(mesh_bvh)
         self.mx = with_render_block_dim(mx, block_dim)
         self.mesh_bvh, self.block_dim = mesh_bvh, self.mx._impl.block_dim.render
         self.num_worlds, self.image_size = int(num_worlds), int(image_size)
