@@ -278,7 +278,7 @@ case "$part" in
     export MUJOCO_GL=egl XLA_PYTHON_CLIENT_PREALLOCATE=false
     timeout "${RENDER_TIMEOUT:-420}" python -m bench.render_speed --scene-dir "$SCENE" \
       --worlds "${RENDER_WORLDS:-2048}" --image-size 128 --rounds "${RENDER_ROUNDS:-5}" --repeats 3 \
-      --mesh-bvh "${RENDER_MESH_BVH:-default,sah}" --block-dim "${RENDER_BLOCK_DIM:-0,128}" \
+      --mesh-bvh "${RENDER_MESH_BVH:-default,sah}" --render-block-dim "${RENDER_BLOCK_DIM:-0,128}" \
       --out "$OUT/render_speed.json" > "$OUT/render_speed.log" 2>&1
     echo "render_speed exit $?" >> "$OUT/status.txt"
     ;;

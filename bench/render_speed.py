@@ -11,12 +11,12 @@ alternation, `--rounds` times each, `--repeats` synchronised calls per round; ea
 median call time of each, the speed-up, and the number of pixels in which the two images differ
 (0 expected: the cache is exact).
 
-`--mesh-bvh default,sah --block-dim 0,128` adds cached renderers with those render settings (the mesh BVH
+`--mesh-bvh default,sah --render-block-dim 0,128` adds cached renderers with those render settings (the mesh BVH
 builder and the megakernel's threads per block, render.CameraRenderer's mesh_bvh / block_dim; default and
 0 are mujoco_warp's cuBQL and 64), timed in the same alternation; `variants` records each one's median and
 its pixels that differ from the default cached renderer's (0 expected: neither setting changes an image).
 
-    python -m bench.render_speed --scene-dir /root/scene/00 --worlds 2048 --mesh-bvh default,sah --block-dim 0,128
+    python -m bench.render_speed --scene-dir /root/scene/00 --worlds 2048 --mesh-bvh default,sah --render-block-dim 0,128
 """
 from __future__ import annotations
 
@@ -26,9 +26,35 @@ import os
 import pathlib
 import time
 
+from bench.solver_sweep import comma_list
 from svla_jax.sim import cpu_flags  # imports jax but starts no backend
 
 cpu_flags.apply()  # MJX on the CPU, before JAX starts a backend
+
+
+def add_render_setting_args(parser: argparse.ArgumentParser) -> None:
+    """--mesh-bvh and --render-block-dim (render.CameraRenderer's mesh_bvh / block_dim), comma lists."""
+    parser.add_argument("--mesh-bvh", type=comma_list(str), default=["default"],
+                        help="comma list of render.MESH_BVH_CONSTRUCTORS and default (mujoco_warp's, cuBQL): the "
+                             "renderer's mesh BVH builder, e.g. default,sah")
+    parser.add_argument("--render-block-dim", type=comma_list(int), default=[0],
+                        help="comma list of the render megakernel's threads per block (0: mujoco_warp's, 64), "
+                             "e.g. 64,128")
+
+
+def render_setting_grid(parser: argparse.ArgumentParser, args) -> list[tuple[str | None, int | None]]:
+    """(mesh_bvh, block_dim) of every combination of --mesh-bvh and --render-block-dim, None for mujoco_warp's
+    (default / 0); a bad value is the parser's error, before any scene loads."""
+    from svla_jax.sim.render import check_block_dim, check_mesh_bvh
+
+    grid = [(None if b == "default" else b, d or None) for b in args.mesh_bvh for d in args.render_block_dim]
+    try:
+        for mesh_bvh, block_dim in grid:
+            check_mesh_bvh(mesh_bvh)
+            check_block_dim(block_dim)
+    except ValueError as e:
+        parser.error(f"--mesh-bvh / --render-block-dim: {e} (default / 0: mujoco_warp's)")
+    return grid
 
 
 def variant_name(mesh_bvh: str | None, block_dim: int | None) -> str:
@@ -91,25 +117,10 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=3, help="random control steps before rendering")
     p.add_argument("--rounds", type=int, default=3)
     p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--mesh-bvh", default="default",
-                   help="comma list of render.MESH_BVH_CONSTRUCTORS and default (mujoco_warp's cuBQL)")
-    p.add_argument("--block-dim", default="0", help="comma list of render megakernel threads per block (0: 64)")
+    add_render_setting_args(p)
     p.add_argument("--out", default="render_speed.json")
     args = p.parse_args()
-
-    from svla_jax.sim.render import check_block_dim, check_mesh_bvh
-
-    mesh_bvhs = [None if b == "default" else b for b in args.mesh_bvh.split(",")]
-    try:
-        block_dims = [int(d) or None for d in args.block_dim.split(",")]
-        for b in mesh_bvhs:
-            check_mesh_bvh(b)
-        for d in block_dims:
-            check_block_dim(d)
-    except ValueError as e:
-        p.error(f"--mesh-bvh {args.mesh_bvh!r} / --block-dim {args.block_dim!r}: {e} "
-                "(default / 0: mujoco_warp's)")
-    variants = [(b, d) for b in mesh_bvhs for d in block_dims]
+    variants = render_setting_grid(p, args)
 
     from svla_jax.sim.scene import load_scene, load_scene_dir
 

@@ -52,6 +52,7 @@ import sys
 import time
 
 from bench import gpu_streams
+from bench.render_speed import add_render_setting_args, render_setting_grid
 from bench.solver_sweep import add_solver_args, comma_list, solver_grid
 from svla_jax.sim import cpu_flags  # imports jax but starts no backend
 
@@ -192,11 +193,7 @@ def main() -> None:
     p.add_argument("--no-render", action="store_true", help="measure only without rendering")
     p.add_argument("--substep", default="split", help="split, forward_step, or a comma list of them")
     p.add_argument("--render-cache", default="on", help="on, off, or on,off: render.CameraRenderer's cache_static")
-    p.add_argument("--mesh-bvh", default="default",
-                   help="comma list of render.MESH_BVH_CONSTRUCTORS and default (mujoco_warp's, cuBQL): the "
-                        "renderer's mesh BVH builder, e.g. default,sah")
-    p.add_argument("--render-block-dim", type=comma_list(int), default=[0],
-                   help="comma list of the render megakernel's threads per block (0: mujoco_warp's, 64), e.g. 64,128")
+    add_render_setting_args(p)
     p.add_argument("--constraints-per-world", type=comma_list(int), default=[1024],
                    help="Env's constraint-row buffer per world (MJX-warp's njmax), comma list; rows past it "
                         "are dropped: buffer_overflow_worlds counts the worlds that lost some (the "
@@ -216,19 +213,11 @@ def main() -> None:
     args = p.parse_args()
 
     from svla_jax.sim.env import SUBSTEP_MODES
-    from svla_jax.sim.render import check_block_dim, check_mesh_bvh
     from svla_jax.sim.scene import load_scene, load_scene_dir
 
     if args.settle_steps < 0:
         p.error(f"--settle-steps must be >= 0, got {args.settle_steps}")
-    mesh_bvhs = [None if b == "default" else b for b in args.mesh_bvh.split(",")]
-    try:
-        for b in mesh_bvhs:
-            check_mesh_bvh(b)
-        for d in args.render_block_dim:
-            check_block_dim(d or None)
-    except ValueError as e:
-        p.error(f"--mesh-bvh {args.mesh_bvh!r} / --render-block-dim: {e} (default / 0: mujoco_warp's)")
+    render_variants = render_setting_grid(p, args)
     scene = load_scene_dir(os.path.expanduser(args.scene_dir)) if args.scene_dir else load_scene(args.suite, args.task)
     results = []
     modes = args.substep.split(",")
@@ -239,7 +228,7 @@ def main() -> None:
     if not set(caches) <= {"on", "off"}:
         p.error(f"--render-cache: each of {args.render_cache!r} must be on or off")
     # (cache, mesh BVH, block dim) of each rendered rollout
-    render_settings = [(c == "on", b, d or None) for c in caches for b in mesh_bvhs for d in args.render_block_dim]
+    render_settings = [(c == "on", b, d) for c in caches for b, d in render_variants]
     worlds = [int(w) for w in args.worlds.split(",")]
     stream_modes = args.streams.split(",")
     if not set(stream_modes) <= {"on", "off"}:

@@ -90,6 +90,37 @@ def _regrouped(mj_model, static_geoms: np.ndarray):
 
 
 @contextlib.contextmanager
+def _one_build_per_content(module, name: str, content, build=None):
+    """Inside, `module.name(mjm, item_id, ...)` returns the object it built earlier for the same item id
+    where `content(mjm, item_id)` (a tuple of arrays) is equal, instead of building another.
+
+    The render contexts of one renderer are made from copies of one scene, and what is shared here is only
+    read by the render kernels. build: what makes a new object (default: the original `module.name`).
+    A module without `name` (another mujoco_warp version) is left alone: each context builds its own."""
+    original = getattr(module, name, None)
+    if original is None:
+        yield
+        return
+    build = build or original
+    made = {}  # item id -> [(content arrays, object)]
+
+    def shared(mjm, item_id, *args, **kwargs):
+        arrays = content(mjm, item_id)
+        for known, result in made.get(int(item_id), []):
+            if all(np.array_equal(a, b) for a, b in zip(known, arrays)):
+                return result
+        result = build(mjm, item_id, *args, **kwargs)
+        made.setdefault(int(item_id), []).append((arrays, result))
+        return result
+
+    setattr(module, name, shared)
+    try:
+        yield
+    finally:
+        setattr(module, name, original)
+
+
+@contextlib.contextmanager
 def _shared_textures():
     """Render contexts created inside share one Warp copy of each texture whose pixels are equal.
 
@@ -102,26 +133,12 @@ def _shared_textures():
     """
     try:
         from mujoco.mjx.third_party.mujoco_warp._src import render_util
-        build, pixels_of = render_util.create_warp_texture, render_util.texture_pixels
+        pixels_of = render_util.texture_pixels
     except (ImportError, AttributeError):
         yield
         return
-    made = {}  # tex_id -> [(pixels, warp texture)]
-
-    def shared(mjm, tex_id):
-        pixels = pixels_of(mjm, tex_id)
-        for known, texture in made.get(int(tex_id), []):
-            if known.shape == pixels.shape and np.array_equal(known, pixels):
-                return texture
-        texture = build(mjm, tex_id)
-        made.setdefault(int(tex_id), []).append((pixels, texture))
-        return texture
-
-    render_util.create_warp_texture = shared
-    try:
+    with _one_build_per_content(render_util, "create_warp_texture", lambda mjm, tex_id: (pixels_of(mjm, tex_id),)):
         yield
-    finally:
-        render_util.create_warp_texture = build
 
 
 # Mesh BVH builders for the render contexts: Warp's host SAH builder (the best trees for ray queries, built
@@ -141,27 +158,21 @@ def _mesh_bvhs(wanted: str | None):
     """
     try:
         from mujoco.mjx.third_party.mujoco_warp._src import bvh as warp_bvh
-        build = warp_bvh.build_mesh_bvh
+        original = warp_bvh.build_mesh_bvh
     except (ImportError, AttributeError):
         yield
         return
-    made = {}  # mesh id -> [(vertices, faces, (wp.Mesh, half extents))]
 
-    def shared(mjm, meshid, constructor=None, leaf_size=2):  # build_mesh_bvh's signature
-        vert = mjm.mesh_vert[mjm.mesh_vertadr[meshid]:mjm.mesh_vertadr[meshid] + mjm.mesh_vertnum[meshid]]
-        face = mjm.mesh_face[mjm.mesh_faceadr[meshid]:mjm.mesh_faceadr[meshid] + mjm.mesh_facenum[meshid]]
-        for known_vert, known_face, result in made.get(int(meshid), []):
-            if np.array_equal(known_vert, vert) and np.array_equal(known_face, face):
-                return result
-        result = build(mjm, meshid, constructor=wanted or constructor or "sah", leaf_size=leaf_size)
-        made.setdefault(int(meshid), []).append((vert.copy(), face.copy(), result))
-        return result
+    def build(mjm, meshid, constructor=None, leaf_size=2):  # build_mesh_bvh's signature
+        return original(mjm, meshid, constructor=wanted or constructor or "sah", leaf_size=leaf_size)
 
-    warp_bvh.build_mesh_bvh = shared
-    try:
+    def mesh_arrays(mjm, meshid):  # copies: the slices are views of the model's arrays
+        vert, face = mjm.mesh_vertadr[meshid], mjm.mesh_faceadr[meshid]
+        return (mjm.mesh_vert[vert:vert + mjm.mesh_vertnum[meshid]].copy(),
+                mjm.mesh_face[face:face + mjm.mesh_facenum[meshid]].copy())
+
+    with _one_build_per_content(warp_bvh, "build_mesh_bvh", mesh_arrays, build):
         yield
-    finally:
-        warp_bvh.build_mesh_bvh = build
 
 
 def check_mesh_bvh(mesh_bvh: str | None) -> None:
