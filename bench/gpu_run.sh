@@ -235,18 +235,25 @@ case "$part" in
     # SIM_JACOBIAN: constraint Jacobian layouts, comma list (default: the scene's, auto = sparse), e.g. dense,auto
     # SIM_SLEEP: MuJoCo island sleeping, comma list of on/off (default: the scene's, off), e.g. on,off: bodies at
     # rest drop out of the solve (CPU, 8 worlds, settled objects: 270 -> 48 constraint rows, 625 -> 13 contacts)
+    # SIM_CCD_ITERATIONS: GJK/EPA's iteration cap in convex collision, comma list (default: the scene's, 35), e.g.
+    # 35,12 (MJX-warp compiles it into its narrowphase kernels: a new value compiles them on the machine)
     # SIM_MESH_BVH: the renderer's mesh BVH builders, comma list (default: mujoco_warp's cuBQL), e.g. default,sah;
-    # SIM_RENDER_BLOCK_DIM: the render megakernel's threads per block, comma list (0: mujoco_warp's 64), e.g. 64,128
+    # SIM_RENDER_BLOCK_DIM: the render megakernel's threads per block, comma list (default: render.RENDER_BLOCK_DIM,
+    # 32; 0: mujoco_warp's 64), e.g. 32,64;
+    # SIM_LEAF_SIZE: triangles per mesh BVH leaf, comma list (0: mujoco_warp's 2), e.g. 0,4
+    # SIM_PHYSICS=off: no physics-only rollouts after the rendered ones (on by default)
     # SIM_STEPS: control steps per timed rollout (default 10); SIM_SETTLE: untimed no-op steps before it
     # (eval.main's wait steps are 10: the objects at rest, asleep with SIM_SLEEP=on, as when a policy acts)
     # SIM_WORLDS / SIM_SOLVERS / SIM_TIMEOUT fit it to the device time left (the first pairs measure first)
     timeout "${SIM_TIMEOUT:-560}" python -m bench.sim_speed --scene-dir "$SCENE" --worlds "${SIM_WORLDS:-2048,512,64}" \
       --image-size 128 --steps "${SIM_STEPS:-10}" --settle-steps "${SIM_SETTLE:-0}" --substep split \
-      --solver "${SIM_SOLVERS:-default,fast}" --physics-only \
+      --solver "${SIM_SOLVERS:-default,fast}" $([ "${SIM_PHYSICS:-on}" = on ] && echo --physics-only) \
       --render-cache "${SIM_RENDER_CACHE:-on,off}" --constraints-per-world "${SIM_NJMAX:-1024}" \
-      --mesh-bvh "${SIM_MESH_BVH:-default}" --render-block-dim "${SIM_RENDER_BLOCK_DIM:-0}" \
+      --mesh-bvh "${SIM_MESH_BVH:-default}" ${SIM_RENDER_BLOCK_DIM:+--render-block-dim "$SIM_RENDER_BLOCK_DIM"} \
+      --mesh-bvh-leaf-size "${SIM_LEAF_SIZE:-0}" \
       ${SIM_LS_ITERATIONS:+--ls-iterations "$SIM_LS_ITERATIONS"} \
       ${SIM_JACOBIAN:+--jacobian "$SIM_JACOBIAN"} ${SIM_SLEEP:+--sleep "$SIM_SLEEP"} \
+      ${SIM_CCD_ITERATIONS:+--ccd-iterations "$SIM_CCD_ITERATIONS"} \
       --groups "${SIM_GROUPS:-1}" --streams "${SIM_STREAMS:-off}" ${SIM_HLO:+--hlo-dir /root/hlo} \
       ${SIM_PROFILE:+--profile /root/prof_sim} ${SIM_PROFILE_ALL:+--profile-all} --out "$OUT/sim_speed.json" > "$OUT/sim_speed.log" 2>&1
     echo "sim_speed exit $?" >> "$OUT/status.txt"
@@ -273,13 +280,14 @@ case "$part" in
     fi
     ;;
   render)  # the render alone at 2048 worlds (bench/render_speed.py): the default cached renderer, the full trace,
-    # and cached ones with RENDER_MESH_BVH x RENDER_BLOCK_DIM (default default,sah x 0,128: mujoco_warp's cuBQL
-    # mesh BVHs or Warp's SAH ones, 64 or 128 threads per block), timed in alternation, with their pixel diffs
+    # and cached ones with RENDER_MESH_BVH x RENDER_BLOCK_DIM x RENDER_LEAF_SIZE (default default x 32,64 x 0: the
+    # renderer's 32 threads per block against mujoco_warp's 64; e.g. default,sah x 32,128 x 0,4: Warp's SAH mesh
+    # BVHs, 128 threads, 4 triangles per BVH leaf; 0 is mujoco_warp's), timed in alternation, with their pixel diffs
     export MUJOCO_GL=egl XLA_PYTHON_CLIENT_PREALLOCATE=false
     timeout "${RENDER_TIMEOUT:-420}" python -m bench.render_speed --scene-dir "$SCENE" \
       --worlds "${RENDER_WORLDS:-2048}" --image-size 128 --rounds "${RENDER_ROUNDS:-5}" --repeats 3 \
-      --mesh-bvh "${RENDER_MESH_BVH:-default,sah}" --render-block-dim "${RENDER_BLOCK_DIM:-0,128}" \
-      --out "$OUT/render_speed.json" > "$OUT/render_speed.log" 2>&1
+      --mesh-bvh "${RENDER_MESH_BVH:-default}" --render-block-dim "${RENDER_BLOCK_DIM:-32,64}" \
+      --mesh-bvh-leaf-size "${RENDER_LEAF_SIZE:-0}" --out "$OUT/render_speed.json" > "$OUT/render_speed.log" 2>&1
     echo "render_speed exit $?" >> "$OUT/status.txt"
     ;;
   eval)

@@ -11,12 +11,14 @@ alternation, `--rounds` times each, `--repeats` synchronised calls per round; ea
 median call time of each, the speed-up, and the number of pixels in which the two images differ
 (0 expected: the cache is exact).
 
-`--mesh-bvh default,sah --render-block-dim 0,128` adds cached renderers with those render settings (the mesh BVH
-builder and the megakernel's threads per block, render.CameraRenderer's mesh_bvh / block_dim; default and
-0 are mujoco_warp's cuBQL and 64), timed in the same alternation; `variants` records each one's median and
-its pixels that differ from the default cached renderer's (0 expected: neither setting changes an image).
+`--mesh-bvh default,sah --render-block-dim 32,64,128 --mesh-bvh-leaf-size 0,4` adds cached renderers with those
+render settings (the mesh BVH builder, the megakernel's threads per block and the triangles per mesh BVH leaf,
+render.CameraRenderer's mesh_bvh / block_dim / mesh_bvh_leaf_size; default and 0 are mujoco_warp's cuBQL, 64
+and 2), every combination other than the renderer's defaults (cuBQL, render.RENDER_BLOCK_DIM = 32, 2 per
+leaf), timed in the same alternation; `variants` records each one's median and its pixels that differ from
+the default cached renderer's (0 expected: no setting changes which surface a ray hits).
 
-    python -m bench.render_speed --scene-dir /root/scene/00 --worlds 2048 --mesh-bvh default,sah --render-block-dim 0,128
+    python -m bench.render_speed --scene-dir /root/scene/00 --worlds 2048 --mesh-bvh default,sah --render-block-dim 32,128
 """
 from __future__ import annotations
 
@@ -25,45 +27,61 @@ import json
 import os
 import pathlib
 import time
+from typing import NamedTuple
 
 from bench.solver_sweep import comma_list
 from svla_jax.sim import cpu_flags  # imports jax but starts no backend
 
 cpu_flags.apply()  # MJX on the CPU, before JAX starts a backend
 
+from svla_jax.sim.render import RENDER_BLOCK_DIM  # noqa: E402  (after the CPU flags)
+
+
+class RenderSetting(NamedTuple):
+    """render.CameraRenderer's speed settings, its defaults by default; None: mujoco_warp's (cuBQL, 64 threads per
+    block, 2 per leaf)."""
+    mesh_bvh: str | None = None
+    block_dim: int | None = RENDER_BLOCK_DIM
+    mesh_bvh_leaf_size: int | None = None
+
+    def name(self) -> str:
+        return (f"cached_{self.mesh_bvh or 'default'}_bd{self.block_dim or 64}"
+                + (f"_leaf{self.mesh_bvh_leaf_size}" if self.mesh_bvh_leaf_size else ""))
+
 
 def add_render_setting_args(parser: argparse.ArgumentParser) -> None:
-    """--mesh-bvh and --render-block-dim (render.CameraRenderer's mesh_bvh / block_dim), comma lists."""
+    """--mesh-bvh, --render-block-dim and --mesh-bvh-leaf-size (render.CameraRenderer's mesh_bvh / block_dim /
+    mesh_bvh_leaf_size), comma lists."""
     parser.add_argument("--mesh-bvh", type=comma_list(str), default=["default"],
                         help="comma list of render.MESH_BVH_CONSTRUCTORS and default (mujoco_warp's, cuBQL): the "
                              "renderer's mesh BVH builder, e.g. default,sah")
-    parser.add_argument("--render-block-dim", type=comma_list(int), default=[0],
-                        help="comma list of the render megakernel's threads per block (0: mujoco_warp's, 64), "
-                             "e.g. 64,128")
+    parser.add_argument("--render-block-dim", type=comma_list(int), default=[RENDER_BLOCK_DIM],
+                        help=f"comma list of the render megakernel's threads per block (default {RENDER_BLOCK_DIM}, "
+                             f"render.RENDER_BLOCK_DIM; 0: mujoco_warp's, 64), e.g. 32,64,128")
+    parser.add_argument("--mesh-bvh-leaf-size", type=comma_list(int), default=[0],
+                        help="comma list of triangles per mesh BVH leaf (0: mujoco_warp's, 2), e.g. 0,4,8")
 
 
-def render_setting_grid(parser: argparse.ArgumentParser, args) -> list[tuple[str | None, int | None]]:
-    """(mesh_bvh, block_dim) of every combination of --mesh-bvh and --render-block-dim, None for mujoco_warp's
+def render_setting_grid(parser: argparse.ArgumentParser, args) -> list[RenderSetting]:
+    """Every combination of --mesh-bvh, --render-block-dim and --mesh-bvh-leaf-size, None for mujoco_warp's
     (default / 0); a bad value is the parser's error, before any scene loads."""
-    from svla_jax.sim.render import check_block_dim, check_mesh_bvh
+    from svla_jax.sim.render import check_block_dim, check_mesh_bvh, check_mesh_bvh_leaf_size
 
-    grid = [(None if b == "default" else b, d or None) for b in args.mesh_bvh for d in args.render_block_dim]
+    grid = [RenderSetting(None if b == "default" else b, d or None, leaf or None)
+            for b in args.mesh_bvh for d in args.render_block_dim for leaf in args.mesh_bvh_leaf_size]
     try:
-        for mesh_bvh, block_dim in grid:
-            check_mesh_bvh(mesh_bvh)
-            check_block_dim(block_dim)
+        for setting in grid:
+            check_mesh_bvh(setting.mesh_bvh)
+            check_block_dim(setting.block_dim)
+            check_mesh_bvh_leaf_size(setting.mesh_bvh_leaf_size)
     except ValueError as e:
-        parser.error(f"--mesh-bvh / --render-block-dim: {e} (default / 0: mujoco_warp's)")
+        parser.error(f"--mesh-bvh / --render-block-dim / --mesh-bvh-leaf-size: {e} (default / 0: mujoco_warp's)")
     return grid
-
-
-def variant_name(mesh_bvh: str | None, block_dim: int | None) -> str:
-    return f"cached_{mesh_bvh or 'default'}_bd{block_dim or 64}"
 
 
 def measure(scene, num_worlds: int, image_size: int, steps: int, rounds: int, repeats: int,
             variants: tuple = ()) -> dict:
-    """variants: (mesh_bvh or None, block_dim or None) pairs of further cached renderers."""
+    """variants: RenderSettings of further cached renderers."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -79,10 +97,10 @@ def measure(scene, num_worlds: int, image_size: int, steps: int, rounds: int, re
         states = step(states, actions)
     renderers = {"cached": env.renderer(),
                  "full": CameraRenderer(env.mj_model, env.mx, num_worlds, image_size, env.cameras, cache_static=False)}
-    for mesh_bvh, block_dim in variants:
-        if (mesh_bvh, block_dim) != (None, None):
-            renderers[variant_name(mesh_bvh, block_dim)] = CameraRenderer(
-                env.mj_model, env.mx, num_worlds, image_size, env.cameras, mesh_bvh=mesh_bvh, block_dim=block_dim)
+    for setting in variants:
+        if setting != RenderSetting():
+            renderers[setting.name()] = CameraRenderer(env.mj_model, env.mx, num_worlds, image_size, env.cameras,
+                                                       **setting._asdict())
     calls = {name: jax.jit(r.render) for name, r in renderers.items()}
     images = {name: np.asarray(call(states.data)) for name, call in calls.items()}  # compiles
     times = {name: [] for name in calls}

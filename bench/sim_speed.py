@@ -12,8 +12,10 @@ H100 or H200, docs/BENCHMARKS.md).
 `--physics-only` adds the same rollout without rendering after the rendered ones; `--no-render`
 measures only that. `--render-cache on,off` measures the rendered rollouts with and without the
 static background cache of world-fixed cameras (svla_jax/sim/render.py; on by default).
-`--mesh-bvh default,sah` and `--render-block-dim 0,128` time the renderer's mesh BVH builder (mujoco_warp's
-cuBQL against Warp's host SAH) and the render megakernel's threads per block; neither changes an image.
+`--mesh-bvh default,sah`, `--render-block-dim 32,64` and `--mesh-bvh-leaf-size 0,4` time the renderer's mesh
+BVH builder (mujoco_warp's cuBQL against Warp's host SAH), the render megakernel's threads per block (default
+render.RENDER_BLOCK_DIM, 32; 0: mujoco_warp's 64) and the triangles per mesh BVH leaf (0: mujoco_warp's 2),
+every combination; none of them changes an image.
 `--substep split|forward_step` picks Env's physics substep (default split:
 step1 -> ctrl -> step2; forward_step: ctrl -> mjx.step -> mjx.forward); a comma list, e.g.
 `--substep split,forward_step`, measures each world count in each mode back to back.
@@ -52,7 +54,7 @@ import sys
 import time
 
 from bench import gpu_streams
-from bench.render_speed import add_render_setting_args, render_setting_grid
+from bench.render_speed import RenderSetting, add_render_setting_args, render_setting_grid
 from bench.solver_sweep import add_solver_args, comma_list, solver_grid
 from svla_jax.sim import cpu_flags  # imports jax but starts no backend
 
@@ -77,7 +79,7 @@ def settle(env, states, steps: int):
 def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, substep: str = "split",
             solver: dict | None = None, profile: str | None = None, render_cache: bool = True,
             groups: int = 1, streams: bool = False, hlo_out: str | None = None, settle_steps: int = 0,
-            mesh_bvh: str | None = None, render_block_dim: int | None = None) -> dict:
+            render_setting: RenderSetting = RenderSetting()) -> dict:
     """One timed rollout (after a compiling one); profile: a directory for a jax.profiler trace of a
     third rollout (warp's kernels show by name: python -m bench.profile_summary DIR --calls 1).
 
@@ -95,7 +97,8 @@ def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, s
     per_group = num_worlds // groups
     t0 = time.perf_counter()
     envs = [Env(scene, num_worlds=per_group, image_size=image_size, substep=substep, render_cache=render_cache,
-                render_mesh_bvh=mesh_bvh, render_block_dim=render_block_dim, **(solver or {}))
+                render_mesh_bvh=render_setting.mesh_bvh, render_block_dim=render_setting.block_dim,
+                render_mesh_bvh_leaf_size=render_setting.mesh_bvh_leaf_size, **(solver or {}))
             for _ in range(groups)]
     env = envs[0]
     renderers = [e.renderer() for e in envs] if render else []  # each group's, built before the trace
@@ -155,8 +158,9 @@ def measure(scene, num_worlds: int, image_size: int, steps: int, render: bool, s
             "solver_niter_max": int(niter.max()), "solver_niter_mean": float(niter.mean()),
             "solver_niter_at_cap": float((niter >= env.solver["iterations"]).mean()),
             "cameras": list(env.cameras) if render else [], "render_cache": render_cache if render else None,
-            "render_mesh_bvh": (mesh_bvh or "mujoco_warp's") if render else None,
+            "render_mesh_bvh": (render_setting.mesh_bvh or "mujoco_warp's") if render else None,
             "render_block_dim": renderers[0].block_dim if render else None,
+            "render_mesh_bvh_leaf_size": (render_setting.mesh_bvh_leaf_size or "mujoco_warp's") if render else None,
             "static_cached_cameras": list(cached),
             "image_size": image_size if render else None,
             "steps": steps, "settle_steps": settle_steps, "settle_s": settle_s, "seconds": seconds,
@@ -227,8 +231,8 @@ def main() -> None:
     caches = args.render_cache.split(",")
     if not set(caches) <= {"on", "off"}:
         p.error(f"--render-cache: each of {args.render_cache!r} must be on or off")
-    # (cache, mesh BVH, block dim) of each rendered rollout
-    render_settings = [(c == "on", b, d) for c in caches for b, d in render_variants]
+    # (cache, RenderSetting) of each rendered rollout
+    render_settings = [(c == "on", setting) for c in caches for setting in render_variants]
     worlds = [int(w) for w in args.worlds.split(",")]
     stream_modes = args.streams.split(",")
     if not set(stream_modes) <= {"on", "off"}:
@@ -242,11 +246,11 @@ def main() -> None:
     plan = [] if args.no_render else [(w, True, rs, mode, solver, split) for w in worlds for rs in render_settings
                                       for mode in modes for solver in solvers for split in splits]
     if args.physics_only or args.no_render:
-        plan += [(w, False, (True, None, None), mode, solver, split) for w in worlds for mode in modes
+        plan += [(w, False, (True, RenderSetting()), mode, solver, split) for w in worlds for mode in modes
                  for solver in solvers for split in splits]
     if args.hlo_dir:
         os.makedirs(args.hlo_dir, exist_ok=True)
-    for num_worlds, render, (cache, mesh_bvh, block_dim), mode, solver, (groups, streams) in plan:
+    for num_worlds, render, (cache, render_setting), mode, solver, (groups, streams) in plan:
         t0 = time.perf_counter()
         label = f"w{num_worlds}_g{groups}_{'streams' if streams else 'serial'}"
         hlo = os.path.join(args.hlo_dir, f"{label}.hlo") if args.hlo_dir and render else None
@@ -258,11 +262,12 @@ def main() -> None:
         try:
             r = measure(scene, num_worlds, args.image_size, args.steps, render, mode, solver,
                         profile, render_cache=cache, groups=groups,
-                        streams=streams, hlo_out=hlo, settle_steps=args.settle_steps, mesh_bvh=mesh_bvh,
-                        render_block_dim=block_dim)
+                        streams=streams, hlo_out=hlo, settle_steps=args.settle_steps, render_setting=render_setting)
         except Exception as e:  # record and go on: a larger batch may not fit
             r = {"worlds": num_worlds, "groups": groups, "streams": streams, "render": render,
-                 "render_cache": cache, "render_mesh_bvh": mesh_bvh, "render_block_dim": block_dim,
+                 "render_cache": cache, "render_mesh_bvh": render_setting.mesh_bvh,
+                 "render_block_dim": render_setting.block_dim,
+                 "render_mesh_bvh_leaf_size": render_setting.mesh_bvh_leaf_size,
                  "substep": mode, "solver_kwargs": solver,
                  "error": f"{type(e).__name__}: {e}"[:2000]}
         r["wall_s"] = time.perf_counter() - t0

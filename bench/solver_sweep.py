@@ -1,8 +1,8 @@
 """Command-line solver sweeps shared by bench/sim_fidelity.py and bench/sim_speed.py.
 
 `--solver` (Env's SOLVER_PRESETS) and `--iterations`, `--ls-iterations`, `--tolerance`, `--jacobian`,
-`--sleep` (overriding the preset) each take a comma list; `solver_grid(args)` gives Env keyword arguments
-for every combination.
+`--sleep`, `--ccd-iterations` (overriding the preset) each take a comma list; `solver_grid(args)` gives Env
+keyword arguments for every combination.
 """
 from __future__ import annotations
 
@@ -26,10 +26,13 @@ def add_solver_args(parser: argparse.ArgumentParser) -> None:
                         help="constraint Jacobian layout(s): auto, dense, sparse (svla_jax.sim.env.JACOBIAN_LAYOUTS)")
     parser.add_argument("--sleep", type=comma_list(str), default=None,
                         help="MuJoCo island sleeping, comma list of off/on (default: the scene's, off in LIBERO)")
+    parser.add_argument("--ccd-iterations", type=comma_list(int), default=None,
+                        help="GJK/EPA iteration cap(s) in convex collision, comma list (default: the scene's, 35)")
 
 
 def solver_grid(parser: argparse.ArgumentParser, args) -> list[dict]:
-    """Env solver kwargs for every (preset, iterations, ls_iterations, tolerance, jacobian) combination."""
+    """Env solver kwargs for every (preset, iterations, ls_iterations, tolerance, jacobian, sleep, ccd_iterations)
+    combination."""
     from svla_jax.sim.env import JACOBIAN_LAYOUTS, SOLVER_PRESETS
 
     if not set(args.solver) <= set(SOLVER_PRESETS):
@@ -41,7 +44,8 @@ def solver_grid(parser: argparse.ArgumentParser, args) -> list[dict]:
     if not set(sleeps) <= {"on", "off", None}:
         parser.error(f"--sleep: each of {','.join(sleeps)!r} must be on or off")
     sleeps = [None if value is None else value == "on" for value in sleeps]
-    lists = [args.iterations or [None], args.ls_iterations or [None], args.tolerance or [None], jacobians, sleeps]
+    lists = [args.iterations or [None], args.ls_iterations or [None], args.tolerance or [None], jacobians, sleeps,
+             args.ccd_iterations or [None]]
     return [{"solver": preset, "solver_iterations": it, "ls_iterations": ls, "tolerance": tol, "jacobian": jac,
-             "sleep": sleep}
-            for preset in args.solver for it, ls, tol, jac, sleep in itertools.product(*lists)]
+             "sleep": sleep, "ccd_iterations": ccd}
+            for preset in args.solver for it, ls, tol, jac, sleep, ccd in itertools.product(*lists)]

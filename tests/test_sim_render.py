@@ -182,17 +182,29 @@ def test_render_contexts_share_their_textures(env):
     assert all(a is b for a, b in zip(full, moving))
 
 
-def test_sah_mesh_bvhs_and_another_block_size_give_the_same_images(env, reset, render):
-    """Warp's SAH mesh BVHs (shared by the renderer's three contexts) and 128 threads per block of the render
-    megakernel find the surfaces mujoco_warp's cuBQL trees and 64 threads find: the images equal the
-    default renderer's bit for bit, after steps that move the arm."""
+def test_sah_mesh_bvhs_and_another_block_size_give_the_same_images(env, reset, render, monkeypatch):
+    """Warp's SAH mesh BVHs with 4 triangles per leaf (shared by the renderer's three contexts) and 128 threads
+    per block of the render megakernel find the surfaces mujoco_warp's cuBQL trees of 2 per leaf and our
+    default 32 threads find: the images equal the default renderer's bit for bit, after steps that move the arm."""
     import gc
+
+    from mujoco.mjx.third_party.mujoco_warp._src import bvh as warp_bvh
 
     from svla_jax.sim.env import ACTION_DIM
     from svla_jax.sim.render import CameraRenderer
 
-    tuned = CameraRenderer(env.mj_model, env.mx, 2, SIZE, env.cameras, mesh_bvh="sah", block_dim=128)
-    assert (tuned.mesh_bvh, tuned.block_dim, env.renderer().block_dim) == ("sah", 128, 64)
+    builds, build_mesh_bvh = [], warp_bvh.build_mesh_bvh
+
+    def recorded(mjm, meshid, constructor="sah", leaf_size=2):
+        builds.append((constructor, leaf_size))
+        return build_mesh_bvh(mjm, meshid, constructor=constructor, leaf_size=leaf_size)
+
+    monkeypatch.setattr(warp_bvh, "build_mesh_bvh", recorded)
+    tuned = CameraRenderer(env.mj_model, env.mx, 2, SIZE, env.cameras, mesh_bvh="sah", block_dim=128,
+                           mesh_bvh_leaf_size=4)
+    monkeypatch.undo()
+    assert (tuned.mesh_bvh, tuned.block_dim, env.renderer().block_dim) == ("sah", 128, 32)  # render.RENDER_BLOCK_DIM
+    assert set(builds) == {("sah", 4)} and len(builds) <= env.mj_model.nmesh  # once per distinct mesh
     meshes = [p.context.mesh_registry for p in (tuned._full, tuned._moving)]
     assert len(meshes[0]) == env.mj_model.nmesh > 0 and list(meshes[0]) == list(meshes[1])  # the same wp.Mesh ids
     step = jax.jit(jax.vmap(env.step))
@@ -216,6 +228,8 @@ def test_bad_render_settings_are_errors(env):
         CameraRenderer(env.mj_model, env.mx, 2, SIZE, mesh_bvh="bvh")
     with pytest.raises(ValueError, match="multiple of 32 in \\[32, 1024\\], got 100"):
         CameraRenderer(env.mj_model, env.mx, 2, SIZE, block_dim=100)
+    with pytest.raises(ValueError, match="leaf size must be a whole number of triangles in \\[1, 64\\], got 0"):
+        Env(env.scene, num_worlds=1, image_size=SIZE, render_mesh_bvh_leaf_size=0)
 
 
 def test_static_background_cache_is_skipped_where_it_would_not_be_exact(env):

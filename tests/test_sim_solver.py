@@ -43,6 +43,17 @@ def test_keyword_overrides_win_over_the_preset(fast_env):
         solver_model(fast_env.scene.mj_model, solver_iterations=0)
 
 
+def test_ccd_iteration_cap_reaches_mjx_warp(fast_env):
+    """ccd_iterations goes to the MjModel copy and to the narrowphase's cap in the MJX-warp model."""
+    capped = Env(fast_env.scene, solver="fast", ccd_iterations=8)
+    assert capped.mj_model.opt.ccd_iterations == 8 and capped.solver["ccd_iterations"] == 8
+    assert int(capped.mx.opt._impl.ccd_iterations) == 8  # what collision_driver's ccd kernels are built with
+    assert "ccd_iterations" in capped.solver["overridden"]
+    assert fast_env.scene.mj_model.opt.ccd_iterations == 35 == fast_env.solver["ccd_iterations"]
+    with pytest.raises(ValueError, match="ccd_iterations must be a positive integer, got 0"):
+        solver_model(fast_env.scene.mj_model, ccd_iterations=0)
+
+
 def test_fast_preset_matches_robosuite(fast_env):
     # as tests/test_sim_env.py's default-solver check, same tolerances
     report = compare_with_robosuite(fast_env, n_steps=12)

@@ -19,8 +19,8 @@ used when the split bridge is unavailable for the installed mujoco.
 Solver: by default the scene's own `mj_model.opt` (LIBERO: Newton, elliptic cones, 100 iterations,
 ls_iterations 50, tolerance 1e-8). `Env(..., solver="fast")` or `"safe"` (SOLVER_PRESETS) or the keyword
 overrides `solver_iterations`, `ls_iterations`, `tolerance`, `jacobian`, `sleep` (MuJoCo's island
-sleeping, off in LIBERO's scenes) apply to a copy of the MjModel before `mjx.put_model`; the values in
-use are in `env.solver`. docs/SIM.md has the fidelity sweep behind the preset, and sleep's.
+sleeping, off in LIBERO's scenes), `ccd_iterations` (GJK / EPA's cap in convex collision) apply to a
+copy of the MjModel before `mjx.put_model`; the values in use are in `env.solver`. docs/SIM.md has the fidelity sweep behind the preset, and sleep's.
 
 Images: `render(states)` through render.CameraRenderer, whose static background cache for
 world-fixed cameras (`render_cache=True`, the default) gives the same images as a full trace, faster.
@@ -46,6 +46,7 @@ import numpy as np
 from mujoco import mjx
 
 from svla_jax.sim import bddl_goal, controller, osc, split_step
+from svla_jax.sim.render import RENDER_BLOCK_DIM, check_block_dim, check_mesh_bvh, check_mesh_bvh_leaf_size
 from svla_jax.sim.scene import Scene
 
 ACTION_DIM = 7  # LIBERO: 3 position delta, 3 axis-angle delta (both normalized to [-1, 1]), gripper
@@ -98,7 +99,7 @@ def without_render_only_fields(mx):
 
 def solver_model(mj_model, solver: str = "default", *, solver_iterations: int | None = None,
                  ls_iterations: int | None = None, tolerance: float | None = None, jacobian: str | None = None,
-                 sleep: bool | None = None):
+                 sleep: bool | None = None, ccd_iterations: int | None = None):
     """(model, settings): `mj_model`, or a copy of it with the preset / overrides applied to its opt.
 
     Explicit keyword values win over the preset's; None keeps the preset's or the scene's value.
@@ -106,16 +107,19 @@ def solver_model(mj_model, solver: str = "default", *, solver_iterations: int | 
     LIBERO's scenes have it off). A body tree at rest (speed under opt.sleep_tolerance for a while)
     stops being simulated until an awake body touches it, so its contacts and constraint rows drop out
     of the solve. That changes the physics slightly; docs/SIM.md has its fidelity against robosuite.
+    ccd_iterations: opt.ccd_iterations, the iteration cap of GJK and EPA in convex-convex collision
+    (MuJoCo's default 35, LIBERO's too); MJX-warp compiles it into its narrowphase kernels, where the
+    slowest pair of a thread block sets the block's time. robosuite (C MuJoCo) keeps the scene's cap.
     `settings` holds the values in use plus the preset's name. The given model is never modified.
     """
     if solver not in SOLVER_PRESETS:
         raise ValueError(f"solver must be one of {tuple(SOLVER_PRESETS)}, got {solver!r}")
     wanted = dict(SOLVER_PRESETS[solver])
     for key, value in (("iterations", solver_iterations), ("ls_iterations", ls_iterations),
-                       ("tolerance", tolerance)):
+                       ("tolerance", tolerance), ("ccd_iterations", ccd_iterations)):
         if value is not None:
             wanted[key] = value
-    for key in ("iterations", "ls_iterations"):
+    for key in ("iterations", "ls_iterations", "ccd_iterations"):
         if key in wanted and (int(wanted[key]) != wanted[key] or wanted[key] < 1):
             raise ValueError(f"{key} must be a positive integer, got {wanted[key]!r}")
     if "tolerance" in wanted and not float(wanted["tolerance"]) >= 0.0:
@@ -139,7 +143,8 @@ def solver_model(mj_model, solver: str = "default", *, solver_iterations: int | 
             setattr(mj_model.opt, key, float(value) if key == "tolerance" else int(value))
     opt = mj_model.opt
     settings = {"preset": solver, "iterations": int(opt.iterations), "ls_iterations": int(opt.ls_iterations),
-                "tolerance": float(opt.tolerance), "solver": mujoco.mjtSolver(opt.solver).name[len("mjSOL_"):],
+                "ccd_iterations": int(opt.ccd_iterations), "tolerance": float(opt.tolerance),
+                "solver": mujoco.mjtSolver(opt.solver).name[len("mjSOL_"):],
                 "cone": mujoco.mjtCone(opt.cone).name[len("mjCONE_"):],
                 "jacobian": mujoco.mjtJacobian(opt.jacobian).name[len("mjJAC_"):],
                 "sleep": bool(opt.enableflags & mujoco.mjtEnableBit.mjENBL_SLEEP),
@@ -183,17 +188,19 @@ class Env:
                  cameras: tuple = ("agentview", "robot0_eye_in_hand"), protocol_flip: bool = True,
                  substep: str = "split", solver: str = "default", solver_iterations: int | None = None,
                  ls_iterations: int | None = None, tolerance: float | None = None, jacobian: str | None = None,
-                 sleep: bool | None = None, render_cache: bool = True, render_mesh_bvh: str | None = None,
-                 render_block_dim: int | None = None):
+                 sleep: bool | None = None, ccd_iterations: int | None = None, render_cache: bool = True,
+                 render_mesh_bvh: str | None = None, render_block_dim: int | None = RENDER_BLOCK_DIM,
+                 render_mesh_bvh_leaf_size: int | None = None):
         release_dropped_envs()
         self.scene = scene
         self.render_cache = bool(render_cache)  # render.CameraRenderer's cache_static
-        # render.CameraRenderer's mesh_bvh / block_dim: how fast rays find their surface, not which one
-        from svla_jax.sim.render import check_block_dim, check_mesh_bvh
-
+        # render.CameraRenderer's mesh_bvh / block_dim / mesh_bvh_leaf_size: how fast rays find their surface,
+        # not which one (None: mujoco_warp's)
         check_mesh_bvh(render_mesh_bvh)  # here, not at the first render
         check_block_dim(render_block_dim)
+        check_mesh_bvh_leaf_size(render_mesh_bvh_leaf_size)
         self.render_mesh_bvh, self.render_block_dim = render_mesh_bvh, render_block_dim
+        self.render_mesh_bvh_leaf_size = render_mesh_bvh_leaf_size
         self.image_size, self.cameras, self.protocol_flip = int(image_size), tuple(cameras), bool(protocol_flip)
         self._renderer = None  # CameraRenderer, created on first render (builds warp BVHs and textures)
         self.meta = scene.meta
@@ -201,7 +208,7 @@ class Env:
         # the scene's MjModel, or a copy with the solver preset / overrides (see solver_model)
         self.mj_model, self.solver = solver_model(scene.mj_model, solver, solver_iterations=solver_iterations,
                                                   ls_iterations=ls_iterations, tolerance=tolerance,
-                                                  jacobian=jacobian, sleep=sleep)
+                                                  jacobian=jacobian, sleep=sleep, ccd_iterations=ccd_iterations)
         self.mx = without_render_only_fields(mjx.put_model(self.mj_model, impl="warp"))
         # MJX-warp's own reading of "auto" (sparse above 32 dofs; C MuJoCo's threshold is 60)
         self.solver["sparse"] = bool(self.mx._impl.is_sparse)
@@ -331,7 +338,8 @@ class Env:
             release_dropped_envs()
             self._renderer = CameraRenderer(self.mj_model, self.mx, self.num_worlds, self.image_size,
                                             self.cameras, self.protocol_flip, cache_static=self.render_cache,
-                                            mesh_bvh=self.render_mesh_bvh, block_dim=self.render_block_dim)
+                                            mesh_bvh=self.render_mesh_bvh, block_dim=self.render_block_dim,
+                                            mesh_bvh_leaf_size=self.render_mesh_bvh_leaf_size)
         return self._renderer
 
     def render(self, state: State) -> jnp.ndarray:

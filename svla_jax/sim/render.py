@@ -148,9 +148,10 @@ MESH_BVH_CONSTRUCTORS = ("sah", "cubql", "lbvh", "median")
 
 
 @contextlib.contextmanager
-def _mesh_bvhs(wanted: str | None):
-    """Render contexts created inside build their mesh BVHs with the `wanted` constructor (None: mujoco_warp's choice)
-    and share one BVH of each mesh whose vertices and faces are equal.
+def _mesh_bvhs(wanted: str | None, wanted_leaf_size: int | None = None):
+    """Render contexts created inside build their mesh BVHs with the `wanted` constructor and `wanted_leaf_size`
+    triangles per leaf (None: mujoco_warp's choices, cuBQL and 2), and share one BVH of each mesh whose vertices
+    and faces are equal.
 
     Meshes are static (the BVH is in the mesh's own frame) and only read by the ray queries, so the three
     contexts of a cached renderer can hold the same wp.Mesh objects. Other mujoco_warp versions, without
@@ -164,7 +165,8 @@ def _mesh_bvhs(wanted: str | None):
         return
 
     def build(mjm, meshid, constructor=None, leaf_size=2):  # build_mesh_bvh's signature
-        return original(mjm, meshid, constructor=wanted or constructor or "sah", leaf_size=leaf_size)
+        return original(mjm, meshid, constructor=wanted or constructor or "sah",
+                        leaf_size=wanted_leaf_size or leaf_size)
 
     def mesh_arrays(mjm, meshid):  # copies: the slices are views of the model's arrays
         vert, face = mjm.mesh_vertadr[meshid], mjm.mesh_faceadr[meshid]
@@ -179,6 +181,18 @@ def check_mesh_bvh(mesh_bvh: str | None) -> None:
     """A ValueError naming the choices unless `mesh_bvh` is one of MESH_BVH_CONSTRUCTORS or None."""
     if mesh_bvh is not None and mesh_bvh not in MESH_BVH_CONSTRUCTORS:
         raise ValueError(f"mesh_bvh must be one of {MESH_BVH_CONSTRUCTORS} or None, got {mesh_bvh!r}")
+
+
+def check_mesh_bvh_leaf_size(leaf_size: int | None) -> None:
+    """A ValueError unless `leaf_size` is None or a whole number of triangles per BVH leaf in [1, 64]."""
+    if leaf_size is not None and (int(leaf_size) != leaf_size or not 1 <= leaf_size <= 64):
+        raise ValueError(f"mesh BVH leaf size must be a whole number of triangles in [1, 64], got {leaf_size!r}")
+
+
+# Threads per block of the render megakernel: 32, not mujoco_warp's 64. At 2048 worlds, two 128 px cameras, the
+# render alone took 104.5 ms against 108.8 ms and a settled rollout 203.0 against 207.3 ms per control step
+# (H200, 2026-12-24, docs/BENCHMARKS.md), with the same pixels; 128 was 9% slower. A launch setting only.
+RENDER_BLOCK_DIM = 32
 
 
 def check_block_dim(block_dim: int | None) -> None:
@@ -245,14 +259,15 @@ class CameraRenderer:
     num_worlds: B, the leading axis of every Data given to `render`; image_size: H = W in pixels;
     cache_static: trace the static geoms once for world-fixed cameras (module docstring);
     mesh_bvh: the mesh BVH builder, one of MESH_BVH_CONSTRUCTORS (None: mujoco_warp's, cuBQL);
-    block_dim: threads per block of the render megakernel (None: mujoco_warp's, 64). Neither changes
+    mesh_bvh_leaf_size: triangles per leaf of those BVHs (None: mujoco_warp's 2; Warp's own default is 4);
+    block_dim: threads per block of the render megakernel (RENDER_BLOCK_DIM; None: mujoco_warp's, 64). None of them changes
     which surface a ray hits, only how fast it is found.
     """
 
     def __init__(self, mj_model, mx, num_worlds: int, image_size: int,
                  cameras: Sequence[str] = ("agentview", "robot0_eye_in_hand"), protocol_flip: bool = True,
                  use_shadows: bool = False, cache_static: bool = True, mesh_bvh: str | None = None,
-                 block_dim: int | None = None):
+                 block_dim: int | None = RENDER_BLOCK_DIM, mesh_bvh_leaf_size: int | None = None):
         import mujoco
 
         if int(image_size) < 1:
@@ -265,8 +280,10 @@ class CameraRenderer:
             raise ValueError(f"cameras {list(cameras)}: {missing or 'none given'} not in the scene; "
                              f"the scene's cameras are {names}")
         check_mesh_bvh(mesh_bvh)
+        check_mesh_bvh_leaf_size(mesh_bvh_leaf_size)
         self.mx = with_render_block_dim(mx, block_dim)
         self.mesh_bvh, self.block_dim = mesh_bvh, self.mx._impl.block_dim.render
+        self.mesh_bvh_leaf_size = mesh_bvh_leaf_size
         self.num_worlds, self.image_size = int(num_worlds), int(image_size)
         self.cameras, self.protocol_flip = tuple(cameras), bool(protocol_flip)
         self._use_shadows = bool(use_shadows)
@@ -282,7 +299,7 @@ class CameraRenderer:
         self.cached_cameras = tuple(fixed) if self.cache_blocker is None else ()
         traced = tuple(c for c in self.cameras if c not in self.cached_cameras)
 
-        with _shared_textures(), _mesh_bvhs(mesh_bvh):
+        with _shared_textures(), _mesh_bvhs(mesh_bvh, mesh_bvh_leaf_size):
             self._full = (self._make_pass(mj_model, traced, VISUAL_GEOM_GROUPS, self.num_worlds, depth=False)
                           if traced else None)
             self._moving = self._background = None
