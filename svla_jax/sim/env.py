@@ -20,7 +20,8 @@ Solver: by default the scene's own `mj_model.opt` (LIBERO: Newton, elliptic cone
 ls_iterations 50, tolerance 1e-8). `Env(..., solver="fast")` or `"safe"` (SOLVER_PRESETS) or the keyword
 overrides `solver_iterations`, `ls_iterations`, `tolerance`, `jacobian`, `sleep` (MuJoCo's island
 sleeping, off in LIBERO's scenes), `ccd_iterations` (GJK / EPA's cap in convex collision) apply to a
-copy of the MjModel before `mjx.put_model`; the values in use are in `env.solver`. docs/SIM.md has the fidelity sweep behind the preset, and sleep's.
+copy of the MjModel before `mjx.put_model`; the values in use are in `env.solver`. docs/SIM.md has the
+fidelity sweep behind the preset, and sleep's.
 
 Images: `render(states)` through render.CameraRenderer, whose static background cache for
 world-fixed cameras (`render_cache=True`, the default) gives the same images as a full trace, faster.

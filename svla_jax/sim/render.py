@@ -260,8 +260,8 @@ class CameraRenderer:
     cache_static: trace the static geoms once for world-fixed cameras (module docstring);
     mesh_bvh: the mesh BVH builder, one of MESH_BVH_CONSTRUCTORS (None: mujoco_warp's, cuBQL);
     mesh_bvh_leaf_size: triangles per leaf of those BVHs (None: mujoco_warp's 2; Warp's own default is 4);
-    block_dim: threads per block of the render megakernel (RENDER_BLOCK_DIM; None: mujoco_warp's, 64). None of them changes
-    which surface a ray hits, only how fast it is found.
+    block_dim: threads per block of the render megakernel (RENDER_BLOCK_DIM; None: mujoco_warp's, 64).
+    None of them changes which surface a ray hits, only how fast it is found.
     """
 
     def __init__(self, mj_model, mx, num_worlds: int, image_size: int,
