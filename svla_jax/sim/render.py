@@ -141,9 +141,10 @@ def _shared_textures():
         yield
 
 
-# Mesh BVH builders for the render contexts: Warp's host SAH builder (the best trees for ray queries, built
-# once per mesh at construction; all of LIBERO-Spatial task 0's 79 meshes in 0.2 s) or the GPU cuBQL builder
-# that mujoco_warp's create_render_context uses. The tree does not change which surface a ray hits.
+# Mesh BVH builders for the render contexts: Warp's host SAH builder (built once per mesh at construction; all
+# of LIBERO-Spatial task 0's 79 meshes in 0.2 s; Warp calls its trees the best for queries, yet on an H200 they
+# rendered 4% slower, docs/SIM.md) or the GPU cuBQL builder that mujoco_warp's create_render_context uses, the
+# default. The tree does not change which surface a ray hits.
 MESH_BVH_CONSTRUCTORS = ("sah", "cubql", "lbvh", "median")
 
 
