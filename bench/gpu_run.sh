@@ -95,6 +95,10 @@ case "$part" in
       case "$mode" in cublas*) flags="--xla_gpu_enable_triton_gemm=false" ;; esac
       # (mode cublaslt: that, with XLA's GEMMs through cuBLASLt, whose algorithms XLA's autotuner then picks from)
       [ "$mode" = cublaslt ] && flags="--xla_gpu_enable_triton_gemm=false --xla_gpu_enable_cublaslt=true"
+      # (mode exhaustive: XLA's Triton GEMMs on, as in default, with the autotuner searching every tiling it
+      # knows, split-K ones among them, against cuBLAS for each GEMM shape; the batch-1 LLM GEMMs stream their
+      # weights at 33-65% of the card's bandwidth under cuBLAS)
+      [ "$mode" = exhaustive ] && flags="--xla_gpu_exhaustive_tiling_search=true"
       # (cublas-never / cublas-skiptemp / cublas-capture: also an XLA command buffer update mode that
       # records the CUDA graph once against stable virtual addresses and remaps the buffers under it,
       # instead of updating its nodes when a buffer moves; the JSON line's fresh_inputs_check shows the
@@ -167,9 +171,18 @@ case "$part" in
     ;;
   int8-gemm)  # the LLM's four batch-1 GEMMs: bf16, int8 widened by XLA, int8 in the Pallas kernel over tilings
     # (INT8_GEMM_ARGS: e.g. "--tilings auto,128x128x64x8x3x2 --runs 20" for a shorter sweep)
-    timeout 240 python -m bench.int8_matmul --rows 128 ${INT8_GEMM_ARGS:-} --out "$OUT/int8_matmul.jsonl" \
-      > "$OUT/int8_matmul.log" 2>&1
-    echo "int8-gemm exit $?" >> "$OUT/status.txt"
+    # GEMM_FLAGS: XLA_FLAGS sets separated by ';', one run each, their lines side by side in int8_matmul.jsonl
+    # (each line names its flags); default: one run under the caller's XLA_FLAGS. E.g. cuBLAS against XLA's
+    # Triton GEMMs with the autotuner's exhaustive tiling search (split-K tilings among them), bf16 only:
+    #   GEMM_FLAGS="--xla_gpu_enable_triton_gemm=false;--xla_gpu_exhaustive_tiling_search=true" \
+    #   INT8_GEMM_ARGS="--runs 20 --no-pallas" bash bench/gpu_run.sh int8-gemm
+    IFS=';' read -ra flag_sets <<< "${GEMM_FLAGS:-${XLA_FLAGS:-}}"
+    [ "${#flag_sets[@]}" = 0 ] && flag_sets=("")
+    for n in "${!flag_sets[@]}"; do
+      XLA_FLAGS="${flag_sets[$n]}" timeout 240 python -m bench.int8_matmul --rows 128 ${INT8_GEMM_ARGS:-} \
+        --out "$OUT/int8_matmul.jsonl" >> "$OUT/int8_matmul.log" 2>&1
+      echo "int8-gemm [${flag_sets[$n]}] exit $?" >> "$OUT/status.txt"
+    done
     ;;
   train)  # 0.8: leaves room for a sim-warm process started beside it (on an 80 GB H100 alone: TRAIN_MEM_FRACTION=0.95)
     export XLA_PYTHON_CLIENT_MEM_FRACTION=${TRAIN_MEM_FRACTION:-0.8}

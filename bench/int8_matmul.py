@@ -67,7 +67,8 @@ def main(argv=None) -> int:
     out = open(args.out, "a") if args.out else None
 
     def emit(record):
-        line = json.dumps(dict(record, device=str(jax.devices()[0].device_kind), jax=jax.__version__))
+        line = json.dumps(dict(record, device=str(jax.devices()[0].device_kind), jax=jax.__version__,
+                               xla_flags=os.environ.get("XLA_FLAGS", "")))
         print(line, flush=True)
         if out:
             out.write(line + "\n")
