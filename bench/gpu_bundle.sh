@@ -8,7 +8,8 @@
 #   carry [".whl/bN"]: mkdir -p /root/whl && cp .whl/bN/* /root/whl/
 # then bash bench/gpu_install.sh (it unpacks into /tmp/site and /root/scene/00).
 # With .warp_cache/warp_cache.tar.xz present (Warp's compiled CUDA kernels, brought back by
-# `SIM_SAVE_WARP_CACHE=1 bash bench/gpu_run.sh sim`: cat its warp_cache.tar.xz* there), it travels too,
+# `SIM_SAVE_WARP_CACHE=1 bash bench/gpu_run.sh sim`: cat its warp_cache.tar.xz* there; or compiled for sm_90
+# on this machine by `python -m bench.warp_aot -- <the GPU call's sim_speed settings>`), it travels too,
 # in a fourth folder if need be, and gpu_install.sh restores it to ~/.cache/warp: the first call then
 # loads the kernels instead of compiling them for ~280-380 s (warp-lang's version must be the same).
 set -euo pipefail

@@ -20,7 +20,8 @@
 #   for the sim part also the MuJoCo wheels and a scene: `bash bench/gpu_bundle.sh` packs both into
 #   .whl/b1..bN, one transfer each (carry [".whl/bN"]: `mkdir -p /root/whl && cp .whl/bN/*
 #   /root/whl/`; .gpu_site beside the last, then `bash bench/gpu_install.sh && ...` as below; four of
-#   38 MB with Warp's kernel cache, SIM_SAVE_WARP_CACHE below (its sleep kernels since 2026-12-23);
+#   38 MB with Warp's kernel cache, SIM_SAVE_WARP_CACHE below (its sleep kernels since 2026-12-23), or built
+#   here without a GPU call: `python -m bench.warp_aot -- <this call's sim_speed settings>` (~15 min on 2 cores);
 #   more scenes for `eval`'s EVAL_TASKS:
 #   EXTRA_TASKS="1 ..." bash bench/gpu_bundle.sh adds a folder .whl/sN/sceneNN each, 38 MB for task 1, sent
 #   with `cp -r .whl/sN/* /root/whl/`, which gpu_install.sh restores as /root/scene/NN). Or, in four
@@ -253,7 +254,8 @@ case "$part" in
     # SIM_MESH_BVH: the renderer's mesh BVH builders, comma list (default: mujoco_warp's cuBQL), e.g. default,sah;
     # SIM_RENDER_BLOCK_DIM: the render megakernel's threads per block, comma list (default: render.RENDER_BLOCK_DIM,
     # 32; 0: mujoco_warp's 64), e.g. 32,64;
-    # SIM_LEAF_SIZE: triangles per mesh BVH leaf, comma list (0: mujoco_warp's 2), e.g. 0,4
+    # SIM_LEAF_SIZE: triangles per mesh BVH leaf, comma list (default: render.RENDER_MESH_BVH_LEAF_SIZE, 1;
+    # 0: mujoco_warp's 2), e.g. 1,0
     # SIM_PHYSICS=off: no physics-only rollouts after the rendered ones (on by default)
     # SIM_STEPS: control steps per timed rollout (default 10); SIM_SETTLE: untimed no-op steps before it
     # (eval.main's wait steps are 10: the objects at rest, asleep with SIM_SLEEP=on, as when a policy acts)
@@ -263,7 +265,7 @@ case "$part" in
       --solver "${SIM_SOLVERS:-default,fast}" $([ "${SIM_PHYSICS:-on}" = on ] && echo --physics-only) \
       --render-cache "${SIM_RENDER_CACHE:-on,off}" --constraints-per-world "${SIM_NJMAX:-1024}" \
       --mesh-bvh "${SIM_MESH_BVH:-default}" ${SIM_RENDER_BLOCK_DIM:+--render-block-dim "$SIM_RENDER_BLOCK_DIM"} \
-      --mesh-bvh-leaf-size "${SIM_LEAF_SIZE:-0}" \
+      ${SIM_LEAF_SIZE:+--mesh-bvh-leaf-size "$SIM_LEAF_SIZE"} \
       ${SIM_LS_ITERATIONS:+--ls-iterations "$SIM_LS_ITERATIONS"} \
       ${SIM_JACOBIAN:+--jacobian "$SIM_JACOBIAN"} ${SIM_SLEEP:+--sleep "$SIM_SLEEP"} \
       ${SIM_CCD_ITERATIONS:+--ccd-iterations "$SIM_CCD_ITERATIONS"} \
@@ -293,14 +295,15 @@ case "$part" in
     fi
     ;;
   render)  # the render alone at 2048 worlds (bench/render_speed.py): the default cached renderer, the full trace,
-    # and cached ones with RENDER_MESH_BVH x RENDER_BLOCK_DIM x RENDER_LEAF_SIZE (default default x 32,64 x 0: the
-    # renderer's 32 threads per block against mujoco_warp's 64; e.g. default,sah x 32,128 x 0,4: Warp's SAH mesh
-    # BVHs, 128 threads, 4 triangles per BVH leaf; 0 is mujoco_warp's), timed in alternation, with their pixel diffs
+    # and cached ones with RENDER_MESH_BVH x RENDER_BLOCK_DIM x RENDER_LEAF_SIZE (default default x 32,64 x 1: the
+    # renderer's 32 threads per block against mujoco_warp's 64, 1 triangle per BVH leaf; e.g. default,sah x 32,128
+    # x 0,4: Warp's SAH mesh BVHs, 128 threads, 4 per leaf; 0 is mujoco_warp's), timed in alternation, with their
+    # pixel diffs
     export MUJOCO_GL=egl XLA_PYTHON_CLIENT_PREALLOCATE=false
     timeout "${RENDER_TIMEOUT:-420}" python -m bench.render_speed --scene-dir "$SCENE" \
       --worlds "${RENDER_WORLDS:-2048}" --image-size 128 --rounds "${RENDER_ROUNDS:-5}" --repeats 3 \
       --mesh-bvh "${RENDER_MESH_BVH:-default}" --render-block-dim "${RENDER_BLOCK_DIM:-32,64}" \
-      --mesh-bvh-leaf-size "${RENDER_LEAF_SIZE:-0}" --out "$OUT/render_speed.json" > "$OUT/render_speed.log" 2>&1
+      --mesh-bvh-leaf-size "${RENDER_LEAF_SIZE:-1}" --out "$OUT/render_speed.json" > "$OUT/render_speed.log" 2>&1
     echo "render_speed exit $?" >> "$OUT/status.txt"
     ;;
   eval)

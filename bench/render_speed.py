@@ -14,8 +14,8 @@ median call time of each, the speed-up, and the number of pixels in which the tw
 `--mesh-bvh default,sah --render-block-dim 32,64,128 --mesh-bvh-leaf-size 0,4` adds cached renderers with those
 render settings (the mesh BVH builder, the megakernel's threads per block and the triangles per mesh BVH leaf,
 render.CameraRenderer's mesh_bvh / block_dim / mesh_bvh_leaf_size; default and 0 are mujoco_warp's cuBQL, 64
-and 2), every combination other than the renderer's defaults (cuBQL, render.RENDER_BLOCK_DIM = 32, 2 per
-leaf), timed in the same alternation; `variants` records each one's median and its pixels that differ from
+and 2), every combination other than the renderer's defaults (cuBQL, render.RENDER_BLOCK_DIM = 32,
+render.RENDER_MESH_BVH_LEAF_SIZE = 1 per leaf), timed in the same alternation; `variants` records each one's median and its pixels that differ from
 the default cached renderer's (0 expected: no setting changes which surface a ray hits).
 
     python -m bench.render_speed --scene-dir /root/scene/00 --worlds 2048 --mesh-bvh default,sah --render-block-dim 32,128
@@ -34,7 +34,7 @@ from svla_jax.sim import cpu_flags  # imports jax but starts no backend
 
 cpu_flags.apply()  # MJX on the CPU, before JAX starts a backend
 
-from svla_jax.sim.render import RENDER_BLOCK_DIM  # noqa: E402  (after the CPU flags)
+from svla_jax.sim.render import RENDER_BLOCK_DIM, RENDER_MESH_BVH_LEAF_SIZE  # noqa: E402  (after the CPU flags)
 
 
 class RenderSetting(NamedTuple):
@@ -42,7 +42,7 @@ class RenderSetting(NamedTuple):
     block, 2 per leaf)."""
     mesh_bvh: str | None = None
     block_dim: int | None = RENDER_BLOCK_DIM
-    mesh_bvh_leaf_size: int | None = None
+    mesh_bvh_leaf_size: int | None = RENDER_MESH_BVH_LEAF_SIZE
 
     def name(self) -> str:
         return (f"cached_{self.mesh_bvh or 'default'}_bd{self.block_dim or 64}"
@@ -58,8 +58,9 @@ def add_render_setting_args(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--render-block-dim", type=comma_list(int), default=[RENDER_BLOCK_DIM],
                         help=f"comma list of the render megakernel's threads per block (default {RENDER_BLOCK_DIM}, "
                              f"render.RENDER_BLOCK_DIM; 0: mujoco_warp's, 64), e.g. 32,64,128")
-    parser.add_argument("--mesh-bvh-leaf-size", type=comma_list(int), default=[0],
-                        help="comma list of triangles per mesh BVH leaf (0: mujoco_warp's, 2), e.g. 0,4,8")
+    parser.add_argument("--mesh-bvh-leaf-size", type=comma_list(int), default=[RENDER_MESH_BVH_LEAF_SIZE],
+                        help=f"comma list of triangles per mesh BVH leaf (default {RENDER_MESH_BVH_LEAF_SIZE}, "
+                             f"render.RENDER_MESH_BVH_LEAF_SIZE; 0: mujoco_warp's, 2), e.g. 0,1,4")
 
 
 def render_setting_grid(parser: argparse.ArgumentParser, args) -> list[RenderSetting]:

@@ -14,7 +14,8 @@ measures only that. `--render-cache on,off` measures the rendered rollouts with 
 static background cache of world-fixed cameras (svla_jax/sim/render.py; on by default).
 `--mesh-bvh default,sah`, `--render-block-dim 32,64` and `--mesh-bvh-leaf-size 0,4` time the renderer's mesh
 BVH builder (mujoco_warp's cuBQL against Warp's host SAH), the render megakernel's threads per block (default
-render.RENDER_BLOCK_DIM, 32; 0: mujoco_warp's 64) and the triangles per mesh BVH leaf (0: mujoco_warp's 2),
+render.RENDER_BLOCK_DIM, 32; 0: mujoco_warp's 64) and the triangles per mesh BVH leaf (default
+render.RENDER_MESH_BVH_LEAF_SIZE, 1; 0: mujoco_warp's 2),
 every combination; none of them changes an image.
 `--substep split|forward_step` picks Env's physics substep (default split:
 step1 -> ctrl -> step2; forward_step: ctrl -> mjx.step -> mjx.forward); a comma list, e.g.

@@ -7,7 +7,7 @@ import pytest
 
 from bench.render_speed import RenderSetting, add_render_setting_args, render_setting_grid
 from bench.solver_sweep import add_solver_args, solver_grid
-from svla_jax.sim.render import RENDER_BLOCK_DIM
+from svla_jax.sim.render import RENDER_BLOCK_DIM, RENDER_MESH_BVH_LEAF_SIZE
 
 
 def parsed(argv, add, grid):
@@ -18,7 +18,7 @@ def parsed(argv, add, grid):
 
 def test_render_grid_defaults_to_the_renderers_own_settings():
     assert parsed([], add_render_setting_args, render_setting_grid) == [RenderSetting()]
-    assert RenderSetting() == RenderSetting(None, RENDER_BLOCK_DIM, None)
+    assert RenderSetting() == RenderSetting(None, RENDER_BLOCK_DIM, RENDER_MESH_BVH_LEAF_SIZE) == RenderSetting(None, 32, 1)
 
 
 def test_render_grid_is_every_combination_with_zero_and_default_for_mujoco_warps():

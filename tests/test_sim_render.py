@@ -184,8 +184,8 @@ def test_render_contexts_share_their_textures(env):
 
 def test_sah_mesh_bvhs_and_another_block_size_give_the_same_images(env, reset, render, monkeypatch):
     """Warp's SAH mesh BVHs with 4 triangles per leaf (shared by the renderer's three contexts) and 128 threads
-    per block of the render megakernel find the surfaces mujoco_warp's cuBQL trees of 2 per leaf and our
-    default 32 threads find: the images equal the default renderer's bit for bit, after steps that move the arm."""
+    per block of the render megakernel find the surfaces mujoco_warp's cuBQL trees at our default 1 per leaf and
+    32 threads find: the images equal the default renderer's bit for bit, after steps that move the arm."""
     import gc
 
     from mujoco.mjx.third_party.mujoco_warp._src import bvh as warp_bvh
@@ -203,7 +203,9 @@ def test_sah_mesh_bvhs_and_another_block_size_give_the_same_images(env, reset, r
     tuned = CameraRenderer(env.mj_model, env.mx, 2, SIZE, env.cameras, mesh_bvh="sah", block_dim=128,
                            mesh_bvh_leaf_size=4)
     monkeypatch.undo()
-    assert (tuned.mesh_bvh, tuned.block_dim, env.renderer().block_dim) == ("sah", 128, 32)  # render.RENDER_BLOCK_DIM
+    # render.RENDER_BLOCK_DIM and RENDER_MESH_BVH_LEAF_SIZE: the default renderer the images are compared with
+    assert (tuned.mesh_bvh, tuned.block_dim, env.renderer().block_dim) == ("sah", 128, 32)
+    assert env.renderer().mesh_bvh_leaf_size == 1
     assert set(builds) == {("sah", 4)} and len(builds) <= env.mj_model.nmesh  # once per distinct mesh
     meshes = [p.context.mesh_registry for p in (tuned._full, tuned._moving)]
     assert len(meshes[0]) == env.mj_model.nmesh > 0 and list(meshes[0]) == list(meshes[1])  # the same wp.Mesh ids

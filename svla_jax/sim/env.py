@@ -47,7 +47,8 @@ import numpy as np
 from mujoco import mjx
 
 from svla_jax.sim import bddl_goal, controller, osc, split_step
-from svla_jax.sim.render import RENDER_BLOCK_DIM, check_block_dim, check_mesh_bvh, check_mesh_bvh_leaf_size
+from svla_jax.sim.render import (RENDER_BLOCK_DIM, RENDER_MESH_BVH_LEAF_SIZE, check_block_dim, check_mesh_bvh,
+                                 check_mesh_bvh_leaf_size)
 from svla_jax.sim.scene import Scene
 
 ACTION_DIM = 7  # LIBERO: 3 position delta, 3 axis-angle delta (both normalized to [-1, 1]), gripper
@@ -191,7 +192,7 @@ class Env:
                  ls_iterations: int | None = None, tolerance: float | None = None, jacobian: str | None = None,
                  sleep: bool | None = None, ccd_iterations: int | None = None, render_cache: bool = True,
                  render_mesh_bvh: str | None = None, render_block_dim: int | None = RENDER_BLOCK_DIM,
-                 render_mesh_bvh_leaf_size: int | None = None):
+                 render_mesh_bvh_leaf_size: int | None = RENDER_MESH_BVH_LEAF_SIZE):
         release_dropped_envs()
         self.scene = scene
         self.render_cache = bool(render_cache)  # render.CameraRenderer's cache_static

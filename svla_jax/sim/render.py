@@ -195,6 +195,12 @@ def check_mesh_bvh_leaf_size(leaf_size: int | None) -> None:
 # (H200, 2026-12-24, docs/BENCHMARKS.md), with the same pixels; 128 was 9% slower. A launch setting only.
 RENDER_BLOCK_DIM = 32
 
+# Triangles per mesh BVH leaf: 1, not mujoco_warp's 2. At 2048 worlds, two 128 px cameras, 32 threads per block, a
+# settled rollout took 204.6 against 205.3 ms per control step (10,009 against 9,977 env-steps/s, H100,
+# 2026-12-24; two calls of the 2-per-leaf default differed by 0.02%), and the render alone 104.1 against 104.5 ms
+# (H200), with the same pixels; 4 per leaf was 8% slower. A BVH build setting only.
+RENDER_MESH_BVH_LEAF_SIZE = 1
+
 
 def check_block_dim(block_dim: int | None) -> None:
     """A ValueError unless `block_dim` is None or a multiple of 32 in [32, 1024] (a CUDA block of whole warps)."""
@@ -260,7 +266,8 @@ class CameraRenderer:
     num_worlds: B, the leading axis of every Data given to `render`; image_size: H = W in pixels;
     cache_static: trace the static geoms once for world-fixed cameras (module docstring);
     mesh_bvh: the mesh BVH builder, one of MESH_BVH_CONSTRUCTORS (None: mujoco_warp's, cuBQL);
-    mesh_bvh_leaf_size: triangles per leaf of those BVHs (None: mujoco_warp's 2; Warp's own default is 4);
+    mesh_bvh_leaf_size: triangles per leaf of those BVHs (RENDER_MESH_BVH_LEAF_SIZE; None: mujoco_warp's 2;
+        Warp's own default is 4);
     block_dim: threads per block of the render megakernel (RENDER_BLOCK_DIM; None: mujoco_warp's, 64).
     None of them changes which surface a ray hits, only how fast it is found.
     """
@@ -268,7 +275,8 @@ class CameraRenderer:
     def __init__(self, mj_model, mx, num_worlds: int, image_size: int,
                  cameras: Sequence[str] = ("agentview", "robot0_eye_in_hand"), protocol_flip: bool = True,
                  use_shadows: bool = False, cache_static: bool = True, mesh_bvh: str | None = None,
-                 block_dim: int | None = RENDER_BLOCK_DIM, mesh_bvh_leaf_size: int | None = None):
+                 block_dim: int | None = RENDER_BLOCK_DIM,
+                 mesh_bvh_leaf_size: int | None = RENDER_MESH_BVH_LEAF_SIZE):
         import mujoco
 
         if int(image_size) < 1:
