@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Pack what the GPU machine's sim benchmark needs into few transfers (.whl/b1..bN, <= 48 MB each: 4 with Warp's cache),
+# Pack what the GPU machine's sim benchmark needs into few transfers (.whl/b1..bN, <= 50 MB each: 3 with Warp's cache),
 # instead of the four that ../shared/gpu/wheels.sh's folders and the scene's parts take:
 #   bash bench/gpu_bundle.sh [SCENE_DIR]   (default ~/.cache/svla_jax/sim/spatial/00; ~6 min on 2 cores)
 # The wheels are unpacked here and re-compressed as one xz tar (zip's deflate leaves warp.so at 115 MB;
@@ -10,8 +10,9 @@
 # With .warp_cache/warp_cache.tar.xz present (Warp's compiled CUDA kernels, brought back by
 # `SIM_SAVE_WARP_CACHE=1 bash bench/gpu_run.sh sim`: cat its warp_cache.tar.xz* there; or compiled for sm_90
 # on this machine by `python -m bench.warp_aot -- <the GPU call's sim_speed settings>`), it travels too,
-# in a fourth folder if need be, and gpu_install.sh restores it to ~/.cache/warp: the first call then
-# loads the kernels instead of compiling them for ~280-380 s (warp-lang's version must be the same).
+# in the same folders (3 of 48.5 MB on 2026-12-24), and gpu_install.sh restores it to ~/.cache/warp: the first
+# call then loads the kernels instead of compiling them for ~280-380 s (warp-lang's version must be the same;
+# from bench.warp_aot, 55 of 60 modules loaded and 5 compiled in 6.5 s on an H100).
 set -euo pipefail
 scene=${1:-$HOME/.cache/svla_jax/sim/spatial/00}
 [ -f "$scene/model.mjb" ] || { echo "no $scene/model.mjb: build the scene cache first (python -m svla_jax.sim.build_cache)" >&2; exit 2; }
@@ -27,8 +28,9 @@ cp "$scene/meta.json" "$scene/init_states.npy" "$work/bundle/scene/"
 xz -T0 -c "$scene/model.mjb" > "$work/bundle/scene/model.mjb.xz"
 [ -f .warp_cache/warp_cache.tar.xz ] && cp .warp_cache/warp_cache.tar.xz "$work/bundle/"
 tar cf "$work/bundle.tar" -C "$work/bundle" .
-# parts of <= 48 MB (a call carries 64 MiB, beside the checkout and .gpu_site), as few as that allows
-parts=$(( ($(stat -c %s "$work/bundle.tar") + 47999999) / 48000000 ))
+# parts of <= 50 MB (a call carries 64 MiB = 67.1 MB, beside the checkout's ~4 MB and .gpu_site's 2 MB), as few
+# as that allows (2026-12-24: 145 MB in 3)
+parts=$(( ($(stat -c %s "$work/bundle.tar") + 49999999) / 50000000 ))
 rm -rf .whl
 split -n "$parts" -a 2 "$work/bundle.tar" "$work/bundle.part."
 n=0

@@ -3,7 +3,7 @@
 # install them into /tmp/site (no registry there), and rebuild the scene cache entry sent in parts.
 set -e
 cd /root/whl
-# or one bundle in parts (.whl/b1..bN, <= 48 MB each, bench/gpu_bundle.sh): an xz tar of the
+# or one bundle in parts (.whl/b1..bN, <= 50 MB each, bench/gpu_bundle.sh): an xz tar of the
 # wheels already unpacked (warp-lang without its CPU compiler and examples, which a GPU run never loads)
 # beside the scene entry
 # more scene cache entries, one transfer each (a folder sceneNN/ with meta.json, init_states.npy and

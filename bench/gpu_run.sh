@@ -19,9 +19,9 @@
 #   mkdir -p .gpu_site && cp -r .venv/lib/python3.11/site-packages/{ml_collections,absl} .gpu_site/
 #   for the sim part also the MuJoCo wheels and a scene: `bash bench/gpu_bundle.sh` packs both into
 #   .whl/b1..bN, one transfer each (carry [".whl/bN"]: `mkdir -p /root/whl && cp .whl/bN/*
-#   /root/whl/`; .gpu_site beside the last, then `bash bench/gpu_install.sh && ...` as below; four of
-#   38 MB with Warp's kernel cache, SIM_SAVE_WARP_CACHE below (its sleep kernels since 2026-12-23), or built
-#   here without a GPU call: `python -m bench.warp_aot -- <this call's sim_speed settings>` (~15 min on 2 cores);
+#   /root/whl/`; .gpu_site beside the last, then `bash bench/gpu_install.sh && ...` as below; three of
+#   up to 50 MB with Warp's kernel cache, SIM_SAVE_WARP_CACHE below (its sleep kernels since 2026-12-23), or built
+#   here without a GPU call: `python -m bench.warp_aot -- <this call's sim_speed settings>` (9-15 min on 2 cores);
 #   more scenes for `eval`'s EVAL_TASKS:
 #   EXTRA_TASKS="1 ..." bash bench/gpu_bundle.sh adds a folder .whl/sN/sceneNN each, 38 MB for task 1, sent
 #   with `cp -r .whl/sN/* /root/whl/`, which gpu_install.sh restores as /root/scene/NN). Or, in four

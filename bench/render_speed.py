@@ -15,8 +15,8 @@ median call time of each, the speed-up, and the number of pixels in which the tw
 render settings (the mesh BVH builder, the megakernel's threads per block and the triangles per mesh BVH leaf,
 render.CameraRenderer's mesh_bvh / block_dim / mesh_bvh_leaf_size; default and 0 are mujoco_warp's cuBQL, 64
 and 2), every combination other than the renderer's defaults (cuBQL, render.RENDER_BLOCK_DIM = 32,
-render.RENDER_MESH_BVH_LEAF_SIZE = 1 per leaf), timed in the same alternation; `variants` records each one's median and its pixels that differ from
-the default cached renderer's (0 expected: no setting changes which surface a ray hits).
+render.RENDER_MESH_BVH_LEAF_SIZE = 1 per leaf), timed in the same alternation; `variants` records each one's
+median and its pixels that differ from the default cached renderer's (0 expected: no setting changes which surface a ray hits).
 
     python -m bench.render_speed --scene-dir /root/scene/00 --worlds 2048 --mesh-bvh default,sah --render-block-dim 32,128
 """
