@@ -295,15 +295,15 @@ case "$part" in
     fi
     ;;
   render)  # the render alone at 2048 worlds (bench/render_speed.py): the default cached renderer, the full trace,
-    # and cached ones with RENDER_MESH_BVH x RENDER_BLOCK_DIM x RENDER_LEAF_SIZE (default default x 32,64 x 1: the
-    # renderer's 32 threads per block against mujoco_warp's 64, 1 triangle per BVH leaf; e.g. default,sah x 32,128
-    # x 0,4: Warp's SAH mesh BVHs, 128 threads, 4 per leaf; 0 is mujoco_warp's), timed in alternation, with their
-    # pixel diffs
+    # and cached ones with RENDER_MESH_BVH x RENDER_BLOCK_DIM x RENDER_LEAF_SIZE (default default x 32,64 x
+    # render.RENDER_MESH_BVH_LEAF_SIZE, 1: the renderer's 32 threads per block against mujoco_warp's 64, 1 triangle
+    # per BVH leaf; e.g. default,sah x 32,128 x 0,4: Warp's SAH mesh BVHs, 128 threads, 4 per leaf; 0 is
+    # mujoco_warp's), timed in alternation, with their pixel diffs
     export MUJOCO_GL=egl XLA_PYTHON_CLIENT_PREALLOCATE=false
     timeout "${RENDER_TIMEOUT:-420}" python -m bench.render_speed --scene-dir "$SCENE" \
       --worlds "${RENDER_WORLDS:-2048}" --image-size 128 --rounds "${RENDER_ROUNDS:-5}" --repeats 3 \
       --mesh-bvh "${RENDER_MESH_BVH:-default}" --render-block-dim "${RENDER_BLOCK_DIM:-32,64}" \
-      --mesh-bvh-leaf-size "${RENDER_LEAF_SIZE:-1}" --out "$OUT/render_speed.json" > "$OUT/render_speed.log" 2>&1
+      ${RENDER_LEAF_SIZE:+--mesh-bvh-leaf-size "$RENDER_LEAF_SIZE"} --out "$OUT/render_speed.json" > "$OUT/render_speed.log" 2>&1
     echo "render_speed exit $?" >> "$OUT/status.txt"
     ;;
   eval)
