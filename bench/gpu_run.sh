@@ -131,7 +131,8 @@ case "$part" in
       # first the host cost per jitted argument under the same flags (bench/dispatch_cost.py, ~10 s)
       XLA_FLAGS="$flags" timeout 60 python -m bench.dispatch_cost --out "$OUT/dispatch_cost_$mode.jsonl" \
         > /dev/null 2>&1 || echo "dispatch_cost $mode failed" >> "$OUT/status.txt"
-      env $vlog XLA_FLAGS="$flags" timeout 200 python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn \
+      # (PROBE_TIMEOUT: seconds per mode; in mode exhaustive the forward had not compiled after 220 s, H100 2026-12-25)
+      env $vlog XLA_FLAGS="$flags" timeout "${PROBE_TIMEOUT:-200}" python -m bench.latency --part jax --configs semanticvla --attention-impl cudnn \
         --batches 1 --runs 50 --projections "${PROBE_PROJECTIONS:-separate,fused}" --pack-vectors "${PROBE_PACK:-no}" \
         ${PROBE_CACHE:+--cache-instruction} ${forward_options:+--forward-xla-options $forward_options} --profile "/root/prof_$mode" \
         --out "$OUT/latency_probe.jsonl" > "$OUT/latency_$mode.log" 2>&1
@@ -180,7 +181,9 @@ case "$part" in
     IFS=';' read -ra flag_sets <<< "${GEMM_FLAGS:-${XLA_FLAGS:-}}"
     [ "${#flag_sets[@]}" = 0 ] && flag_sets=("")
     for n in "${!flag_sets[@]}"; do
-      XLA_FLAGS="${flag_sets[$n]}" timeout 240 python -m bench.int8_matmul --rows 128 ${INT8_GEMM_ARGS:-} \
+      # (INT8_GEMM_TIMEOUT: seconds per pass; under --xla_gpu_exhaustive_tiling_search=true 240 s covered the
+      # autotuning of qkv_proj alone on an H100, 2026-12-25)
+      XLA_FLAGS="${flag_sets[$n]}" timeout "${INT8_GEMM_TIMEOUT:-240}" python -m bench.int8_matmul --rows 128 ${INT8_GEMM_ARGS:-} \
         --out "$OUT/int8_matmul.jsonl" >> "$OUT/int8_matmul.log" 2>&1
       echo "int8-gemm [${flag_sets[$n]}] exit $?" >> "$OUT/status.txt"
     done
@@ -198,8 +201,10 @@ case "$part" in
       timeout 90 python -m bench.attention_check --out "$OUT/attention_check.jsonl" > "$OUT/attention_check.log" 2>&1
       echo "attention_check exit $?" >> "$OUT/status.txt"
     fi
+    # (TRAIN_PROFILE=0: no profile of the first run's steps, whose xz packing takes about a minute)
+    profile_arg=""; [ "${TRAIN_PROFILE:-1}" = 1 ] && profile_arg="--profile /root/prof_train"
     timeout "${TRAIN_TIMEOUT:-500}" python -m bench.train_step --which "${WHICH:-torch_full,jax_cudnn,jax}" --batch 16 --steps 10 \
-      --timeout 300 --profile /root/prof_train --out /root/train_out > "$OUT/train_step.log" 2>&1
+      --timeout 300 $profile_arg --out /root/train_out > "$OUT/train_step.log" 2>&1
     echo "train_step exit $?" >> "$OUT/status.txt"
     cp /root/train_out/summary.json "$OUT/train_summary.json"  # (at most 8 files come back: not each <which>.json)
     # a same-machine baseline: the cuDNN step once more with other bench.train_step flags (~230 s each)
@@ -218,8 +223,15 @@ case "$part" in
     # LORA_SEPARATE=1: the adapter's GEMMs kept apart from the base layer's (model.lora.separate_gemms=True, the
     # byte count's steps 2 and 4; the default until 2026-12-22's H100 run timed it 1.9% slower)
     [ -n "${LORA_SEPARATE:-}" ] && train_baseline lora_separate --lora-separate-gemms on
-    # TRAIN_XLA_VARIANT="FLAGS": the cuDNN step once more under XLA_FLAGS=FLAGS (e.g. --xla_gpu_enable_cublaslt=true)
-    [ -n "${TRAIN_XLA_VARIANT:-}" ] && (export XLA_FLAGS="$TRAIN_XLA_VARIANT"; train_baseline xla_variant)
+    # TRAIN_XLA_VARIANT="FLAGS[;FLAGS...]": the cuDNN step once more under each XLA_FLAGS set, in order
+    # (e.g. "--xla_gpu_enable_triton_gemm=false;--xla_gpu_enable_cublaslt=true"): train_summary_xla_variant_N.json,
+    # each result's xla_flags naming its set
+    if [ -n "${TRAIN_XLA_VARIANT:-}" ]; then
+      IFS=';' read -ra train_flag_sets <<< "$TRAIN_XLA_VARIANT"
+      for n in "${!train_flag_sets[@]}"; do
+        (export XLA_FLAGS="${train_flag_sets[$n]}"; train_baseline "xla_variant_$((n + 1))")
+      done
+    fi
     # BASELINE_TREE=DIR: the same step from an earlier commit's code, on the same machine: DIR is a git worktree
     # of it, carried with the call (git worktree add .baseline_tree REV; echo .baseline_tree >> .git/info/exclude;
     # git -C .baseline_tree rev-parse --short HEAD > .baseline_tree/REV; carry [".baseline_tree", ".gpu_site"]);

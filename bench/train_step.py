@@ -287,7 +287,8 @@ def bench_jax(which: str, batch_size: int, steps: int, tiny: bool, remat: bool, 
     n_trainable = sum(x.size for x in jax.tree.leaves(abstract_state.trainable))
     n_total = n_trainable + sum(x.size for x in jax.tree.leaves(abstract_state.frozen))
     return dict(
-        which=which, attention_impl=attention_impl or "default", device=device.device_kind, jax=jax.__version__, batch=batch_size,
+        which=which, attention_impl=attention_impl or "default", device=device.device_kind, jax=jax.__version__,
+        xla_flags=os.environ.get("XLA_FLAGS", ""), batch=batch_size,
         batch_per_device=per_device_batch, devices=devices, mesh=dict(data=devices // fsdp, fsdp=fsdp),
         llm_seq_len=seq_len, sequence_multiple=cfg.token_multiple if step_kind == "jax" else None,
         remat=remat, lora_backward=cfg.lora.backward, lora_separate_gemms=cfg.lora.separate_gemms,
