@@ -201,7 +201,7 @@ case "$part" in
       timeout 90 python -m bench.attention_check --out "$OUT/attention_check.jsonl" > "$OUT/attention_check.log" 2>&1
       echo "attention_check exit $?" >> "$OUT/status.txt"
     fi
-    # (TRAIN_PROFILE=0: no profile of the first run's steps, whose xz packing takes about a minute)
+    # (TRAIN_PROFILE=0: no profile of the first run's steps, so no trace to pack into $OUT)
     profile_arg=""; [ "${TRAIN_PROFILE:-1}" = 1 ] && profile_arg="--profile /root/prof_train"
     timeout "${TRAIN_TIMEOUT:-500}" python -m bench.train_step --which "${WHICH:-torch_full,jax_cudnn,jax}" --batch 16 --steps 10 \
       --timeout 300 $profile_arg --out /root/train_out > "$OUT/train_step.log" 2>&1
@@ -225,7 +225,8 @@ case "$part" in
     [ -n "${LORA_SEPARATE:-}" ] && train_baseline lora_separate --lora-separate-gemms on
     # TRAIN_XLA_VARIANT="FLAGS[;FLAGS...]": the cuDNN step once more under each XLA_FLAGS set, in order
     # (e.g. "--xla_gpu_enable_triton_gemm=false;--xla_gpu_enable_cublaslt=true"): train_summary_xla_variant_N.json,
-    # each result's xla_flags naming its set
+    # each result's xla_flags naming its set; each set adds a log and a summary, and at most 8 files come back
+    # from $OUT (with gpu.csv, status.txt and the first run's two: 2 sets, TRAIN_PROFILE=0)
     if [ -n "${TRAIN_XLA_VARIANT:-}" ]; then
       IFS=';' read -ra train_flag_sets <<< "$TRAIN_XLA_VARIANT"
       for n in "${!train_flag_sets[@]}"; do
