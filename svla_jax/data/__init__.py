@@ -1,4 +1,4 @@
-"""RLDS LIBERO data pipeline (TFDS on the host CPU, numpy batches, global jax.Arrays on the mesh).
+"""RLDS LIBERO data pipeline (TFDS metadata, no TensorFlow; numpy batches, global jax.Arrays on the mesh).
 
 Modules, one concept each (import what you need; importing this package imports nothing heavy):
 
@@ -15,9 +15,10 @@ Modules, one concept each (import what you need; importing this package imports 
   tokenization     prompt and instruction tokenisation; tokenizers from local directories or built from the data
   mixture          mixture names and sampling probabilities
   sampling         index-based sampling as a pure function of (seed, step, process)
-  write            Episode + write_dataset (and CLI): episodes -> TFDS RLDS dataset
+  write            Episode + write_dataset (and CLI): episodes -> TFDS RLDS dataset; merge_datasets
+  tfrecord         TFRecord files read and written without TensorFlow (CRC-32C framing)
   stats            CLI: raw action / state statistics of datasets
   synthetic        synthetic LIBERO-like episodes for tests and benchmarks
   errors           the exception classes (all derive from DataError)
-  tensorflow_cpu   TensorFlow imported with the GPUs hidden
+  tensorflow_cpu   TensorFlow imported with the GPUs hidden (only the tests use it, as a reference)
 """

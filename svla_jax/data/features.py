@@ -54,8 +54,10 @@ READ_FEATURES: dict[str, ExpectedFeature] = {
 }
 
 
-def libero_features(image_shape: tuple[int, int, int] = (256, 256, 3), encoding_format: str = "jpeg"):
-    """The full LIBERO RLDS FeaturesDict, as OpenVLA publishes it, for images of `image_shape`."""
+def libero_features(image_shape: tuple[int, int, int] = (256, 256, 3), encoding_format: str = "jpeg",
+                    metadata_keys: tuple[str, ...] = ()):
+    """The full LIBERO RLDS FeaturesDict, as OpenVLA publishes it, for images of `image_shape`; `metadata_keys`
+    adds int32 scalars to episode_metadata (e.g. task_index, init_state_index of generated demonstrations)."""
     image = lambda: tfds.features.Image(shape=image_shape, dtype=np.uint8, encoding_format=encoding_format)  # noqa: E731
     scalar = lambda dtype: tfds.features.Scalar(dtype=dtype)  # noqa: E731
     return tfds.features.FeaturesDict({
@@ -74,7 +76,8 @@ def libero_features(image_shape: tuple[int, int, int] = (256, 256, 3), encoding_
             "is_terminal": scalar(np.bool_),
             "language_instruction": tfds.features.Text(),
         }),
-        "episode_metadata": tfds.features.FeaturesDict({"file_path": tfds.features.Text()}),
+        "episode_metadata": tfds.features.FeaturesDict({
+            "file_path": tfds.features.Text(), **{key: scalar(np.int32) for key in metadata_keys}}),
     })
 
 
@@ -88,6 +91,16 @@ def lookup_feature(features, path: str):
             return None
         node = node[part]
     return node
+
+
+def integer_metadata(features) -> list[str]:
+    """Paths 'episode_metadata/<key>' of the integer scalar episode metadata a dataset declares."""
+    metadata = lookup_feature(features, "episode_metadata")
+    if not isinstance(metadata, tfds.features.FeaturesDict):
+        return []
+    return [f"episode_metadata/{key}" for key in sorted(metadata.keys())
+            if isinstance(metadata[key], tfds.features.Tensor) and tuple(metadata[key].shape) == ()
+            and np.issubdtype(np.dtype(metadata[key].np_dtype), np.integer)]
 
 
 def _describe_found(feature) -> str:

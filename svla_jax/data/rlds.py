@@ -5,7 +5,8 @@ e.g. `modified_libero_rlds/libero_spatial_no_noops/1.0.0/`. `locate_dataset` fin
 version unless `name:version` pins one); `read_episodes` reads the episodes of one process's shard
 (`tfds.split_for_jax_process`: process p of n reads a contiguous 1/n of the episodes, touching only
 the TFRecord files that hold them) into an `EpisodeTable`: actions and states as float arrays, images
-kept as their stored JPEG/PNG bytes (decoded per sample later), per-step instruction ids.
+kept as their stored JPEG/PNG bytes (decoded per sample later), per-step instruction ids. No TensorFlow:
+shards are read by svla_jax.data.tfrecord and parsed by tfds' NumPy example parser, in a thread pool.
 
 Every failure is an error, never a skip: a missing directory or dataset (DatasetNotFoundError lists
 the paths searched and the datasets found), a feature missing or mis-declared in features.json
@@ -15,6 +16,7 @@ state (NonFiniteValueError names dataset, episode, step and dimension).
 """
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import os
 import pathlib
@@ -30,9 +32,9 @@ from svla_jax.data.errors import (
     NonFiniteValueError,
     ShardReadError,
 )
-from svla_jax.data.tensorflow_cpu import tf
+from svla_jax.data.tfrecord import read_records
 
-import tensorflow_datasets as tfds  # noqa: E402  (after tensorflow_cpu hid the GPUs)
+import tensorflow_datasets as tfds  # noqa: E402  (metadata and NumPy example parsing; no TensorFlow needed)
 from tensorflow_datasets.core import example_parser  # noqa: E402
 
 
@@ -61,6 +63,8 @@ class EpisodeTable:
       episode_indices:  int64   [E]     position of each episode in the whole dataset (file order)
       episode_paths:    str     [E]     episode_metadata/file_path ('' when the dataset has none)
       image_shape:      (H, W, 3) declared in features.json (H, W may be None: variable)
+      episode_metadata: {key: int64 [E]} the integer episode_metadata fields besides file_path (e.g. the
+                        task_index and init_state_index of svla_jax.sim.demos episodes); empty if none
     """
 
     location: DatasetLocation
@@ -75,6 +79,7 @@ class EpisodeTable:
     episode_indices: np.ndarray
     episode_paths: tuple[str, ...]
     image_shape: tuple
+    episode_metadata: dict = dataclasses.field(default_factory=dict)
 
     @property
     def num_steps(self) -> int:
@@ -216,53 +221,48 @@ def read_episodes(
     has_file_path = spec.lookup_feature(features, spec.FILE_PATH) is not None
     if has_file_path:
         paths.append(spec.FILE_PATH)
-    parser = example_parser.ExampleParser(_parse_spec(features, paths))
+    metadata_paths = spec.integer_metadata(features)
+    paths += metadata_paths
+    parser = example_parser.ExampleParserNp(_parse_spec(features, paths))
 
     filenames = [str(fi.filename) for fi in file_instructions]
     for filename in filenames:
         if not os.path.isfile(filename):
             raise ShardReadError(f"shard {filename} listed in {location.path}/dataset_info.json does not exist")
-    skips = np.array([fi.skip for fi in file_instructions], np.int64)
-    takes = np.array([fi.take for fi in file_instructions], np.int64)
 
-    # One tf.data pipeline over all of this process's files, in order, each record tagged with the index
-    # of its file (so that a failure names the file); parsing runs in parallel, order kept.
-    def file_records(file_index, filename, skip, take):
-        records = tf.data.TFRecordDataset(filename).skip(skip).take(take)
-        return records.map(lambda record: (file_index, record))
+    # This process's files in order, records parsed in NumPy (no TensorFlow), with a thread pool: the protobuf
+    # parse releases the GIL, so shards are read and parsed side by side, the episodes kept in file order.
+    def read_file(file_index: int) -> list[dict]:
+        fi = file_instructions[file_index]
+        examples = []
+        try:
+            for record in read_records(filenames[file_index], skip=int(fi.skip), take=int(fi.take)):
+                examples.append(parser.parse_example(record))
+        except Exception as error:  # a damaged file, or records that do not match features.json
+            reason = str(error) if isinstance(error, ShardReadError) else f"{type(error).__name__}: {error}"
+            raise ShardReadError(
+                f"shard {filenames[file_index]} could not be read after {len(examples)} of its episodes (the file "
+                f"is truncated or corrupt, or its records do not match features.json; re-download or re-write "
+                f"it): {reason}") from error
+        if len(examples) != int(fi.take):
+            raise ShardReadError(
+                f"shard {filenames[file_index]} holds {int(fi.skip) + len(examples)} episodes; dataset_info.json "
+                f"says {fi.examples_in_shard} (the file is truncated or the metadata is stale)")
+        return examples
 
-    dataset = (
-        tf.data.Dataset.from_tensor_slices((np.arange(len(filenames)), filenames, skips, takes))
-        .flat_map(file_records)
-        .map(lambda i, record: (i, parser.parse_example(record)), num_parallel_calls=tf.data.AUTOTUNE, deterministic=True)
-        .prefetch(tf.data.AUTOTUNE)
-    )
     columns: dict[str, list] = {p: [] for p in paths}
     episode_indices: list[int] = []
-    received = np.zeros(len(filenames), np.int64)
-    first_indices = [shard_offsets[os.path.basename(f)] + int(s) for f, s in zip(filenames, skips)]
-    try:
-        for file_index, example in dataset.as_numpy_iterator():
-            for p in paths:
-                columns[p].append(_nested_get(example, p))
-            episode_indices.append(first_indices[file_index] + int(received[file_index]))
-            received[file_index] += 1
-    except tf.errors.OpError as error:
-        unfinished = np.flatnonzero(received < takes)  # files are read in order: the first unfinished failed
-        failed = int(unfinished[0]) if len(unfinished) else len(filenames) - 1
-        raise ShardReadError(
-            f"shard {filenames[failed]} could not be read after {int(received[failed])} of its episodes (the file "
-            f"is truncated or corrupt, or its records do not match features.json; re-download or re-write it): "
-            f"{error.message}"
-        ) from error
-    short = np.flatnonzero(received != takes)
-    if len(short):
-        fi = file_instructions[int(short[0])]
-        raise ShardReadError(
-            f"shard {filenames[int(short[0])]} holds {fi.skip + int(received[short[0]])} episodes; dataset_info.json "
-            f"says {fi.examples_in_shard} (the file is truncated or the metadata is stale)"
-        )
-    return _to_table(location, builder, columns, episode_indices, with_images, has_file_path)
+    workers = max(1, min(len(filenames), os.cpu_count() or 1, 8))
+    with concurrent.futures.ThreadPoolExecutor(workers, thread_name_prefix="svla-rlds") as pool:
+        for file_index, examples in enumerate(pool.map(read_file, range(len(filenames)))):
+            first = shard_offsets[os.path.basename(filenames[file_index])] + int(file_instructions[file_index].skip)
+            for offset, example in enumerate(examples):
+                for p in paths:
+                    columns[p].append(_nested_get(example, p))
+                episode_indices.append(first + offset)
+    table = _to_table(location, builder, columns, episode_indices, with_images, has_file_path)
+    return dataclasses.replace(table, episode_metadata={
+        path.split("/", 1)[1]: np.asarray(columns[path], np.int64).reshape(-1) for path in metadata_paths})
 
 
 def _to_table(location, builder, columns, episode_indices, with_images, has_file_path) -> EpisodeTable:

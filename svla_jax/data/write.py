@@ -3,7 +3,8 @@
 Turns episodes (numpy arrays plus an instruction) into `<data_dir>/<name>/<version>/` holding
 dataset_info.json, features.json and TFRecord shards `<name>-<split>.tfrecord-NNNNN-of-MMMMM`: the
 layout and feature spec OpenVLA publishes LIBERO in (see `features.libero_features`), readable by
-`tfds.builder_from_directory` and by `svla_jax.data.rlds`. Episodes keep the order they were given in
+`tfds.builder_from_directory` and by `svla_jax.data.rlds`; no TensorFlow is needed (TFRecord framing:
+svla_jax.data.tfrecord; serialization: tfds' NumPy serializer). Episodes keep the order they were given in
 (shard i holds episodes [i * episodes_per_shard, (i + 1) * episodes_per_shard)).
 
 Library:
@@ -35,9 +36,9 @@ import numpy as np
 
 from svla_jax.data.errors import DataError, EpisodeFormatError, NonFiniteValueError
 from svla_jax.data.features import ACTION_DIM, JOINT_STATE_DIM, STATE_DIM, libero_features
-from svla_jax.data.tensorflow_cpu import tf
+from svla_jax.data.tfrecord import TFRecordWriter
 
-import tensorflow_datasets as tfds  # noqa: E402  (after tensorflow_cpu hid the GPUs)
+import tensorflow_datasets as tfds  # noqa: E402  (metadata and serialization in NumPy; no TensorFlow needed)
 from tensorflow_datasets.core import example_serializer  # noqa: E402
 
 
@@ -52,6 +53,8 @@ class Episode:
     instruction: the language instruction (the same for every step).
     file_path: episode_metadata/file_path (e.g. the source HDF5 demo); free text.
     reward: float32 [T] or None for LIBERO's convention (1 on the last step, else 0).
+    metadata: further int32 episode_metadata fields, e.g. {"task_index": 3, "init_state_index": 17}
+      (svla_jax.sim.demos); every episode of a dataset must have the same keys.
     """
 
     image: np.ndarray
@@ -62,6 +65,7 @@ class Episode:
     instruction: str
     file_path: str = ""
     reward: np.ndarray | None = None
+    metadata: dict[str, int] | None = None
 
     def check(self, index: int, check_finite: bool = True) -> None:
         """Raise EpisodeFormatError / NonFiniteValueError naming episode `index` if anything is off."""
@@ -141,7 +145,8 @@ def _episode_example(episode: Episode, encoding_format: str, jpeg_quality: int) 
             "is_terminal": last,
             "language_instruction": [episode.instruction] * steps,
         },
-        "episode_metadata": {"file_path": episode.file_path},
+        "episode_metadata": {"file_path": episode.file_path,
+                             **{key: np.int32(value) for key, value in (episode.metadata or {}).items()}},
     }
 
 
@@ -184,21 +189,25 @@ def write_dataset(
         writer = None
         for index, episode in enumerate(episodes):
             episode.check(index, check_finite=check_finite)
+            metadata_keys = tuple(sorted(episode.metadata or {}))
             if image_shape is None:
-                image_shape = tuple(episode.image.shape[1:])
-                features = libero_features(image_shape, encoding_format)
+                image_shape, first_keys = tuple(episode.image.shape[1:]), metadata_keys
+                features = libero_features(image_shape, encoding_format, metadata_keys)
                 serializer = example_serializer.ExampleSerializer(features.get_serialized_info())
             elif tuple(episode.image.shape[1:]) != image_shape:
                 raise EpisodeFormatError(
                     f"episode {index}: images are {tuple(episode.image.shape[1:])}, but episode 0's are "
                     f"{image_shape}; all episodes of a dataset must share one image size"
                 )
+            elif metadata_keys != first_keys:
+                raise EpisodeFormatError(f"episode {index}: metadata keys {list(metadata_keys)}, but episode 0's are "
+                                         f"{list(first_keys)}; all episodes of a dataset must have the same")
             if writer is None or shard_lengths[-1] == episodes_per_shard:
                 if writer is not None:
                     writer.close()
                 shard_paths.append(temp_dir / f"{name}-{split}.tfrecord-{len(shard_paths):05d}")
                 shard_lengths.append(0)
-                writer = tf.io.TFRecordWriter(str(shard_paths[-1]))
+                writer = TFRecordWriter(shard_paths[-1])
             example = features.encode_example(_episode_example(episode, encoding_format, jpeg_quality))
             writer.write(serializer.serialize_example(example))
             shard_lengths[-1] += 1
@@ -224,6 +233,51 @@ def write_dataset(
     except BaseException:
         shutil.rmtree(temp_dir, ignore_errors=True)
         raise
+    return final_dir
+
+
+def merge_datasets(parts: list[str | os.PathLike], data_dir: str | os.PathLike, name: str, *,
+                   version: str = "1.0.0", split: str = "train", overwrite: bool = False,
+                   description: str | None = None) -> pathlib.Path:
+    """Join datasets written by write_dataset (same features) into `<data_dir>/<name>/<version>/`, in order.
+
+    The parts' shards are moved, not rewritten, and renumbered; the parts' directories are removed once
+    the merged dataset is in place (it appears atomically, as in write_dataset). Used to build a dataset
+    piece by piece, resumably (svla_jax.sim.demos writes one part per task).
+    """
+    parts = [pathlib.Path(p) for p in parts]
+    if not parts:
+        raise EpisodeFormatError(f"no parts were given for dataset {name!r}; nothing to write")
+    final_dir = pathlib.Path(data_dir) / name / version
+    if final_dir.exists() and not overwrite:
+        raise FileExistsError(f"{final_dir} exists; pass overwrite=True (CLI: --overwrite) to replace it")
+    builders = [tfds.builder_from_directory(str(p)) for p in parts]
+    features = builders[0].info.features
+    for part, builder in zip(parts[1:], builders[1:]):
+        if builder.info.features.get_serialized_info() != features.get_serialized_info():
+            raise EpisodeFormatError(f"{part} declares other features than {parts[0]}; parts must share them")
+    shards = [(p / f, n) for p, b in zip(parts, builders)
+              for f, n in zip(b.info.splits[split].filenames, b.info.splits[split].shard_lengths)]
+    temp_dir = final_dir.parent / f".{version}.incomplete-{uuid.uuid4().hex[:8]}"
+    temp_dir.mkdir(parents=True)
+    try:
+        num_bytes = 0
+        for index, (path, _) in enumerate(shards):
+            target = temp_dir / f"{name}-{split}.tfrecord-{index:05d}-of-{len(shards):05d}"
+            os.link(path, target)  # hard links: the parts stay whole until the merged dataset is in place
+            num_bytes += target.stat().st_size
+        split_info = tfds.core.SplitInfo(name=split, shard_lengths=[n for _, n in shards], num_bytes=num_bytes)
+        tfds.folder_dataset.write_metadata(
+            data_dir=temp_dir, features=features, split_infos=[split_info], version=version, check_data=False,
+            description=description or f"LIBERO-format RLDS dataset {name} written by svla_jax.data.write")
+        if final_dir.exists():
+            shutil.rmtree(final_dir)
+        temp_dir.rename(final_dir)
+    except BaseException:
+        shutil.rmtree(temp_dir, ignore_errors=True)
+        raise
+    for part in parts:
+        shutil.rmtree(part, ignore_errors=True)
     return final_dir
 
 
