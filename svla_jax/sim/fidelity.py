@@ -94,3 +94,34 @@ def compare_with_robosuite(env, n_steps: int, init_index: int = 0, reference: di
         "solver": dict(env.solver), "solver_niter_max": int(max(niter)), "solver_niter_mean": float(np.mean(niter)),
         "robosuite_seconds": reference["seconds"], "ours_seconds_incl_compile": ours_seconds,
     }
+
+
+def robosuite_replay(env_or_task, init_state: np.ndarray, actions: np.ndarray, wait_steps: int = 10,
+                     hold_steps: int = 0) -> dict:
+    """Replays a recorded action sequence in LIBERO's robosuite env (C MuJoCo) from a packaged initial state:
+    `wait_steps` of LIBERO's no-op first, as the demonstrations (svla_jax.sim.demos) and the evaluation do,
+    then the actions, then `hold_steps` of holding still (arm command 0, the last gripper command): a success
+    that comes a step or two after the recorded one is the same outcome.
+
+    Returns {'success': the BDDL goal held after some step, 'success_step': the first such step (1-based, after
+    the wait; -1 if never), 'steps': len(actions)}. `env_or_task`: a reference env (make_reference_env; reused
+    across calls) or a tasks.TaskInfo (one is built and closed here).
+    """
+    own = not hasattr(env_or_task, "step")
+    ref = make_reference_env(env_or_task) if own else env_or_task
+    try:
+        set_reference_state(ref, init_state)
+        for _ in range(wait_steps):
+            ref.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))
+        first = -1
+        actions = np.asarray(actions, np.float64)
+        hold = np.zeros((hold_steps, actions.shape[1]))
+        hold[:, -1] = actions[-1, -1] if len(actions) else -1.0
+        for t, action in enumerate(np.concatenate([actions, hold])):
+            ref.step(action)
+            if first < 0 and reference_success(ref):
+                first = t + 1
+    finally:
+        if own:
+            ref.close()
+    return {"success": first > 0, "success_step": first, "steps": int(len(actions))}
