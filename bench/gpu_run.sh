@@ -11,6 +11,10 @@
 #   bash bench/gpu_run.sh train   # issue 5 train step: JAX full pipeline and LLM alone, each with its PEFT reference
 #   bash bench/gpu_run.sh sim     # issue 6 MJX env-steps/s at 64/512/2048 worlds, default vs fast solver
 #   bash bench/gpu_run.sh render  # issue 6 the two-camera render alone at 2048 worlds: mesh BVH builders x block sizes
+#   bash bench/gpu_run.sh learn   # issue 45: expert demonstrations in MJX -> train.main (small config) -> eval.main
+#                                 # on the whole suite -> an export of the checkpoint, each stage resumable
+#                                 # (LEARN_STAGES="demos train eval export"; a later call continues where the
+#                                 # last stopped while the machine is warm)
 #   bash bench/gpu_run.sh eval    # closed-loop `python -m eval.main` on the bundle's scene (LIBERO-Spatial task 0),
 #                                 # 50 trials at the protocol's 256 px and step limit, per solver preset; the
 #                                 # checkpoint travels in carry (EVAL_CHECKPOINT, default runs/demo/run: `make demo`)
@@ -342,7 +346,43 @@ case "$part" in
     # the pictures and summaries of every run as one file (the call returns at most 8)
     tar cf "$OUT/eval.tar" -C /root/eval . 2>/dev/null
     ;;
-  *) echo "usage: bash bench/gpu_run.sh {latency|latency-probe|int8-gemm|train|sim-warm|sim|render|eval}" >&2; exit 2 ;;
+  learn)
+    export MUJOCO_GL=egl XLA_PYTHON_CLIENT_PREALLOCATE=false
+    unset XLA_PYTHON_CLIENT_MEM_FRACTION  # the demo and eval workers share the GPU with Warp's own buffers
+    suite=${LEARN_SUITE:-spatial}
+    config=${LEARN_CONFIG:-configs/semanticvla.py:small}
+    tag=${LEARN_TAG:-$(basename "${config%%:*}" .py)_${config##*:}}
+    data=/root/learn/data; run=/root/learn/$tag
+    for stage in ${LEARN_STAGES:-demos train eval export}; do
+      start=$SECONDS
+      case "$stage" in
+        demos)  # DEMO_EPISODES per task (50), DEMO_IMAGE_SIZE (256, the protocol's), DEMO_WORKERS processes (5)
+          timeout "${DEMO_TIMEOUT:-420}" python -m svla_jax.sim.demos --suite "$suite" --sim-cache /root/simcache \
+            --episodes-per-task "${DEMO_EPISODES:-50}" --image-size "${DEMO_IMAGE_SIZE:-256}" \
+            --workers "${DEMO_WORKERS:-5}" --out "$data" --no-progress > "$OUT/demos_$suite.log" 2>&1
+          code=$?; cp "$data/demos_$suite.json" "$OUT/" 2>/dev/null ;;
+        train)  # TRAIN_TIMEOUT seconds at most; SIGTERM saves the step in flight, and the next call resumes it
+          timeout "${TRAIN_TIMEOUT:-480}" python -m train.main --config "$config" --workdir "$run" --no_progress \
+            --config.data.data_dir="$data" --config.data.datasets="libero_${suite}_no_noops" \
+            ${TRAIN_ARGS:-} > "$OUT/train_$tag.log" 2>&1
+          code=$?; cp "$run/metrics.jsonl" "$run/training_curve.png" "$OUT/" 2>/dev/null ;;
+        eval)  # the protocol (SPEC section 4) on every task of the suite, EVAL_WORKERS processes sharing the GPU
+          timeout "${EVAL_TIMEOUT:-480}" python -m eval.main --checkpoint "$run" --suite "$suite" \
+            --sim-cache /root/simcache --workers-per-device "${EVAL_WORKERS:-5}" --no-progress \
+            --out "$run/eval_$suite" ${EVAL_ARGS:-} > "$OUT/eval_$tag.log" 2>&1
+          code=$?
+          cp "$run/eval_$suite/summary.json" "$run/eval_$suite/success_rates.png" "$OUT/" 2>/dev/null
+          tar cf - -C "$run" "eval_$suite" | xz -T0 > "$OUT/eval_$tag.tar.xz" ;;
+        export)  # the latest checkpoint without its optimizer state, in bfloat16, in parts that come back
+          rm -rf /root/learn/export && python -m eval.export --checkpoint "$run" --out /root/learn/export \
+            --dtype bfloat16 --command "train.main --config $config (bench/gpu_run.sh learn)" > "$OUT/export.log" 2>&1
+          code=$?; tar cf - -C /root/learn export | pack_out "$OUT/export_$tag.tar.xz" 0 ;;
+        *) echo "unknown LEARN_STAGES entry $stage" >> "$OUT/status.txt"; continue ;;
+      esac
+      echo "learn $stage exit $code wall $((SECONDS - start)) s" >> "$OUT/status.txt"
+    done
+    ;;
+  *) echo "usage: bash bench/gpu_run.sh {latency|latency-probe|int8-gemm|train|sim-warm|sim|render|eval|learn}" >&2; exit 2 ;;
 esac
 tail -n 5 "$OUT"/*.log
 cat "$OUT/status.txt"

@@ -1,7 +1,8 @@
 """Building blocks of every config: the full-size SemanticVLA (SPEC sections 1-2) and its tiny CPU form.
 
-Each file in configs/ is one paper variant: `get_config(variant)` with variant '' (full size) or
-'tiny' (width <= 64, 2 layers, 56 px images, for CPU tests). `--config configs/x.py:tiny` selects it.
+Each file in configs/ is one paper variant: `get_config(variant)` with variant '' (full size), 'small'
+(trained from scratch on one GPU: every module at a few million parameters, 128 px images) or 'tiny'
+(width <= 64, 2 layers, 56 px images, for CPU tests). `--config configs/x.py:small` selects it.
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from svla_jax.models.llama import llama2_7b
 from svla_jax.models.siglip_text import siglip_so400m_text
 from svla_jax.models.vit import dinov2_large_reg4, siglip_so400m
 
-VARIANTS = ("", "tiny")
+VARIANTS = ("", "small", "tiny")
 
 # LoRA on every linear layer of the LLM and both ViTs' blocks (PEFT "all-linear" minus the LM head).
 LORA_TARGETS = r"^(llm/layers_\d+|dino/blocks_\d+|siglip/blocks_\d+)/"
@@ -132,8 +133,30 @@ def tiny(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
     return config
 
 
+def small(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+    """The same variant at a size that trains from scratch on one GPU in minutes (no pretrained weights):
+    128 px images in 16 px patches (64 per image), 4-block towers of width 128, a 4-layer LLM of width 256,
+    every module of the variant kept, all weights trained (no LoRA; the SigLIP text tower stays frozen)."""
+    m = config.model
+    m.dino.update(image_size=128, patch_size=16, width=128, depth=4, num_heads=4, mlp_dim=512)
+    m.siglip.update(image_size=128, patch_size=16, width=128, depth=4, num_heads=4, mlp_dim=512)
+    if m.text is not None:
+        m.text.update(vocab_size=1024, max_len=24, width=128, depth=2, num_heads=4, mlp_dim=512, projection_dim=128)
+    m.llm.update(vocab_size=1024, width=256, depth=4, num_heads=4, num_kv_heads=4, mlp_dim=768)
+    if m.dense_fuser_pairs:
+        m.dense_fuser_pairs = [[0, 0], [2, 2]]
+    m.dtype = "float32"
+    m.lora.update(rank=0, alpha=0.0)
+    config.prompt_len = 40  # OpenVLA's prompt template plus the longest LIBERO instruction (word-level tokenizer)
+    config.text_len = 24
+    config.train.update(learning_rate=3e-4, warmup_steps=500, decay_steps=20_000, final_learning_rate=1e-5,
+                        global_batch_size=128, num_steps=20_000, weight_decay=1e-4, grad_clip=1.0, log_every=50)
+    config.checkpoint.update(every_steps=1000, keep_last=2, keep_every=None)
+    return config
+
+
 def select(config: ml_collections.ConfigDict, variant: str) -> ml_collections.ConfigDict:
     if variant not in VARIANTS:
         raise ValueError(f"unknown config variant {variant!r}; valid variants: {list(VARIANTS)} "
                          f"('' is full size, e.g. configs/semanticvla.py:tiny)")
-    return tiny(config) if variant == "tiny" else config
+    return {"tiny": tiny, "small": small}.get(variant, lambda c: c)(config)

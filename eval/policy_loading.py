@@ -143,6 +143,8 @@ def load_policy(checkpoint: str | pathlib.Path, *, config: str | None = None, as
         raise PolicyLoadError(f"{path} holds no checkpoint: expected <step>/params and <step>/assets (training), "
                               f"checkpoints/<step>/ under a workdir, or port_config.json (svla_jax.port)")
     model_config = SemanticVLAConfig.from_dict(cfg.model)
+    if model_config.dtype == "float32":  # an export stored in bfloat16 (eval/export.py): compute as trained
+        params = jax.tree.map(lambda x: x.astype(np.float32) if x.dtype == jax.numpy.bfloat16 else x, params)
     if inference_layout:
         from svla_jax.models.deploy import to_inference
 

@@ -22,9 +22,12 @@ def test_every_paper_variant_has_a_config():
 
 
 @pytest.mark.parametrize("name", CONFIG_FILES)
-def test_config_builds_at_both_sizes(name):
-    for variant in ("", "tiny"):
+def test_config_builds_at_every_size(name):
+    for variant in ("", "small", "tiny"):
         config = SemanticVLAConfig.from_dict(load_config(config_path(name, variant)).model)
+        if variant == "small":  # trained from scratch: every weight trains, no adapters
+            assert not config.lora.enabled and config.dino.image_size == config.siglip.image_size == 128
+            assert max(config.dino.width, config.siglip.width) == 128 and config.llm.width == 256
         if variant == "tiny":
             assert max(config.dino.width, config.siglip.width, config.llm.width) <= 64
             assert config.dino.depth == config.siglip.depth == config.llm.depth == 2
@@ -61,7 +64,7 @@ def test_overrides_are_typed():
 
 
 def test_unknown_variant_and_file():
-    with pytest.raises(ConfigError, match=r"valid variants: \['', 'tiny'\]"):
+    with pytest.raises(ConfigError, match=r"valid variants: \['', 'small', 'tiny'\]"):
         load_config(config_path("semanticvla", "huge"))
     with pytest.raises(ConfigError, match="configs/ has"):
         load_config("configs/nope.py")

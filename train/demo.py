@@ -1,15 +1,19 @@
-"""The embedded default, end to end with no downloads: generate a LIBERO-format dataset, train the tiny
-SemanticVLA on it, evaluate it in MJX LIBERO worlds, print the success rate.
+"""The embedded default, end to end with no downloads: expert demonstrations generated in MJX, the tiny
+SemanticVLA trained on them and evaluated in MJX LIBERO worlds, then the small policy the repository ships
+evaluated on the same task.
 
-    python -m train.demo                       # runs/demo: data/, run/ (checkpoints, logs), run/eval/
-    python -m train.demo --steps 400 --trials 8 --max-steps 80
+    python -m train.demo                       # runs/demo: data/, run/ (checkpoints, logs), run/eval/, shipped_eval/
+    python -m train.demo --episodes 8 --steps 400 --trials 4
 
-Each stage is resumable: the dataset is written once, training resumes from its latest checkpoint, and
-the evaluation skips finished tasks, so rerunning the command after an interruption picks up where it
-stopped. The dataset is synthetic (svla_jax/data/synthetic.py: random-walk actions, drawn images, the
-task's real instruction), not demonstrations of the task, so the policy learns the data format and the
-pipeline runs for real, but the expected success rate is 0%. The episode is shortened (--max-steps) so
-that the demo takes minutes on a laptop CPU; drop --max-steps for LIBERO's protocol length.
+Stages, each resumable (rerunning the command after an interruption picks up where it stopped):
+1. `svla_jax.sim.demos`: the scripted privileged-state expert solves LIBERO-Spatial task 0 in `--episodes`
+   parallel MJX worlds; the successful episodes become `libero_spatial_no_noops` (RLDS).
+2. `train.loop`: the tiny config (CPU-sized: 2 blocks, width <= 64) trains on them for `--steps` steps.
+3. `eval.main`: the tiny policy on that task, `--trials` worlds of `--max-steps` control steps. It shows the
+   pipeline; a model this small trained for minutes on a handful of episodes is not expected to succeed.
+4. `eval.main` on the shipped checkpoint (`--shipped`, trained on the GPU by the project's own commands on 50
+   generated demonstrations per task of LIBERO-Spatial; checkpoints/README.md): `--shipped-trials` trials of
+   the task at the protocol's step limit and 256 px renders. This is the policy that visibly succeeds.
 """
 from __future__ import annotations
 
@@ -19,6 +23,7 @@ import sys
 
 SUITE = "spatial"
 DATASET = "libero_spatial_no_noops"
+SHIPPED = pathlib.Path(__file__).resolve().parent.parent / "checkpoints" / "semanticvla_small_spatial"
 
 
 def parse(argv):
@@ -26,29 +31,18 @@ def parse(argv):
     p.add_argument("--workdir", default="runs/demo")
     p.add_argument("--config", default="configs/semanticvla.py:tiny")
     p.add_argument("--task", default="0", help="LIBERO-Spatial task id or name")
-    p.add_argument("--episodes", type=int, default=8)
-    p.add_argument("--steps", type=int, default=200, help="training steps")
-    p.add_argument("--trials", type=int, default=4, help="evaluation trials (parallel MJX worlds)")
-    p.add_argument("--max-steps", type=int, default=40, help="control steps per episode (LIBERO-Spatial: 220)")
-    p.add_argument("--image-size", type=int, default=112, help="render size (the tiny model takes 56 px)")
+    p.add_argument("--episodes", type=int, default=4, help="expert episodes (parallel MJX worlds)")
+    p.add_argument("--steps", type=int, default=200, help="training steps of the tiny config")
+    p.add_argument("--trials", type=int, default=4, help="evaluation trials of the tiny policy (parallel MJX worlds)")
+    p.add_argument("--max-steps", type=int, default=40, help="control steps per trial of the tiny policy")
+    p.add_argument("--image-size", type=int, default=64, help="render size of the demonstrations and of the tiny "
+                                                             "policy's evaluation (the tiny model takes 56 px)")
+    p.add_argument("--shipped", default=str(SHIPPED), help="the shipped checkpoint to evaluate ('' to skip)")
+    p.add_argument("--shipped-trials", type=int, default=2)
+    p.add_argument("--shipped-max-steps", type=int, help="control steps per trial (default: the protocol's 220)")
+    p.add_argument("--shipped-image-size", type=int, default=256, help="render size (protocol: 256)")
     p.add_argument("--no-progress", action="store_true")
     return p.parse_args(argv)
-
-
-def write_data(data_dir: pathlib.Path, language: str, episodes: int) -> None:
-    import numpy as np
-
-    from svla_jax.data.synthetic import synthetic_episode
-    from svla_jax.data.write import write_dataset
-
-    if (data_dir / DATASET).is_dir():
-        print(f"dataset: {data_dir / DATASET} (exists)", flush=True)
-        return
-    rng = np.random.default_rng(0)
-    generated = (synthetic_episode(rng, int(rng.integers(30, 50)), 128, instruction=language,
-                                   file_path=f"demo/episode{i}") for i in range(episodes))
-    write_dataset(generated, data_dir, DATASET, episodes_per_shard=4)
-    print(f"dataset: wrote {episodes} episodes to {data_dir / DATASET}", flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -57,15 +51,29 @@ def main(argv: list[str] | None = None) -> int:
 
     cpu_flags.apply()  # MJX on the CPU: before JAX starts
     from svla_jax.config_loader import load_config
+    from svla_jax.sim import demos
     from svla_jax.sim.tasks import get_task
 
     workdir = pathlib.Path(args.workdir).absolute()
     task = get_task(SUITE, args.task)
-    write_data(workdir / "data", task.language, args.episodes)
+    data = workdir / "data"
+    if (data / DATASET).is_dir():
+        print(f"dataset: {data / DATASET} (exists)", flush=True)
+    else:
+        print(f"dataset: the scripted expert in {args.episodes} MJX worlds of LIBERO-Spatial task {task.task_id}",
+              flush=True)
+        report = demos.generate(SUITE, [task.task_id], args.episodes, data, image_size=args.image_size,
+                                progress=not args.no_progress)
+        row = report["tasks"][str(task.task_id)]
+        if not row.get("successes"):
+            print(f"error: the expert solved none of the {args.episodes} episodes; nothing to train on",
+                  file=sys.stderr)
+            return 1
+        print(f"dataset: wrote {row['successes']} expert episodes to {data / DATASET}", flush=True)
 
     from train.loop import train
 
-    overrides = {"data.data_dir": str(workdir / "data"), "data.datasets": DATASET,
+    overrides = {"data.data_dir": str(data), "data.datasets": DATASET,
                  "data.stats_cache_dir": str(workdir / "stats_cache"), "train.num_steps": args.steps,
                  "checkpoint.every_steps": 50}
     config = load_config(args.config, [f"{k}={v}" for k, v in overrides.items()])
@@ -76,11 +84,24 @@ def main(argv: list[str] | None = None) -> int:
 
     from eval import main as eval_main
 
-    print(f"evaluating on LIBERO-Spatial task {task.task_id} ({task.language!r}), {args.trials} trials", flush=True)
-    return eval_main.main(["--checkpoint", str(workdir / "run"), "--suite", SUITE, "--tasks", str(task.task_id),
+    progress = ["--no-progress"] if args.no_progress else []
+    print(f"evaluating the tiny policy on LIBERO-Spatial task {task.task_id} ({task.language!r}), {args.trials} "
+          "trials", flush=True)
+    code = eval_main.main(["--checkpoint", str(workdir / "run"), "--suite", SUITE, "--tasks", str(task.task_id),
                            "--trials", str(args.trials), "--max-steps", str(args.max_steps), "--image-size",
-                           str(args.image_size), "--out", str(workdir / "run" / "eval")]
-                          + (["--no-progress"] if args.no_progress else []))
+                           str(args.image_size), "--out", str(workdir / "run" / "eval")] + progress)
+    if code or not args.shipped:
+        return code
+    shipped = pathlib.Path(args.shipped)
+    if not (shipped / "params").is_dir():
+        print(f"no shipped checkpoint at {shipped}: skipping its evaluation", flush=True)
+        return 0
+    print(f"evaluating the shipped small policy {shipped} on the same task, {args.shipped_trials} trials", flush=True)
+    return eval_main.main(["--checkpoint", str(shipped), "--suite", SUITE, "--tasks", str(task.task_id),
+                           "--trials", str(args.shipped_trials), "--image-size", str(args.shipped_image_size),
+                           "--out", str(workdir / "shipped_eval")]
+                          + (["--max-steps", str(args.shipped_max_steps)] if args.shipped_max_steps else [])
+                          + progress)
 
 
 if __name__ == "__main__":
