@@ -145,3 +145,25 @@ def test_writer_rejects_bad_episodes_by_name(tmp_path):
     with pytest.raises(EpisodeFormatError, match="dtype float64"):
         write_dataset([Episode(**{**good.__dict__, "state": good.state.astype(np.float64)})], tmp_path, "bad")
     assert not (tmp_path / "bad" / "1.0.0").exists()  # nothing half-written is left behind
+
+
+def test_episode_metadata_and_merged_parts(tmp_path):
+    """Integer episode metadata round-trips; merge_datasets joins parts in order, renumbering their shards."""
+    import dataclasses
+
+    from svla_jax.data.write import merge_datasets
+
+    episodes = [dataclasses.replace(e, metadata={"task_index": i // 2, "init_state_index": i})
+                for i, e in enumerate(synthetic_episodes(seed=7, num_episodes=5, steps=(3, 6), image_size=16))]
+    first = write_dataset(episodes[:2], tmp_path / "parts" / "a", "part")
+    second = write_dataset(episodes[2:], tmp_path / "parts" / "b", "part", episodes_per_shard=2)
+    merged = merge_datasets([first, second], tmp_path, "joined")
+    assert not first.exists() and not second.exists()
+    assert sorted(p.name for p in merged.glob("*.tfrecord-*")) == [f"joined-train.tfrecord-{i:05d}-of-00003"
+                                                                   for i in range(3)]
+    table = read_episodes(locate_dataset(tmp_path, "joined"))
+    np.testing.assert_array_equal(table.episode_metadata["task_index"], [0, 0, 1, 1, 2])
+    np.testing.assert_array_equal(table.episode_metadata["init_state_index"], np.arange(5))
+    np.testing.assert_array_equal(table.actions, np.concatenate([e.action for e in episodes]))
+    with pytest.raises(EpisodeFormatError, match="metadata keys"):
+        write_dataset([episodes[0], dataclasses.replace(episodes[1], metadata=None)], tmp_path, "mixed")

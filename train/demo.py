@@ -11,9 +11,10 @@ Stages, each resumable (rerunning the command after an interruption picks up whe
 2. `train.loop`: the tiny config (CPU-sized: 2 blocks, width <= 64) trains on them for `--steps` steps.
 3. `eval.main`: the tiny policy on that task, `--trials` worlds of `--max-steps` control steps. It shows the
    pipeline; a model this small trained for minutes on a handful of episodes is not expected to succeed.
-4. `eval.main` on the shipped checkpoint (`--shipped`, trained on the GPU by the project's own commands on 50
-   generated demonstrations per task of LIBERO-Spatial; checkpoints/README.md): `--shipped-trials` trials of
-   the task at the protocol's step limit and 256 px renders. This is the policy that visibly succeeds.
+4. `eval.main` on the shipped checkpoint (`--shipped`, trained on the GPU by the project's own commands on
+   generated demonstrations of all of LIBERO-Spatial; checkpoints/README.md): `--shipped-trials` trials of
+   task `--shipped-task` at the protocol's step limit and 256 px renders. This is the policy that visibly
+   succeeds (a frame grid and a GIF of its trials in shipped_eval/).
 """
 from __future__ import annotations
 
@@ -38,6 +39,7 @@ def parse(argv):
     p.add_argument("--image-size", type=int, default=64, help="render size of the demonstrations and of the tiny "
                                                              "policy's evaluation (the tiny model takes 56 px)")
     p.add_argument("--shipped", default=str(SHIPPED), help="the shipped checkpoint to evaluate ('' to skip)")
+    p.add_argument("--shipped-task", default="2", help="LIBERO-Spatial task of the shipped policy's evaluation")
     p.add_argument("--shipped-trials", type=int, default=2)
     p.add_argument("--shipped-max-steps", type=int, help="control steps per trial (default: the protocol's 220)")
     p.add_argument("--shipped-image-size", type=int, default=256, help="render size (protocol: 256)")
@@ -96,8 +98,10 @@ def main(argv: list[str] | None = None) -> int:
     if not (shipped / "params").is_dir():
         print(f"no shipped checkpoint at {shipped}: skipping its evaluation", flush=True)
         return 0
-    print(f"evaluating the shipped small policy {shipped} on the same task, {args.shipped_trials} trials", flush=True)
-    return eval_main.main(["--checkpoint", str(shipped), "--suite", SUITE, "--tasks", str(task.task_id),
+    shipped_task = get_task(SUITE, args.shipped_task)
+    print(f"evaluating the shipped small policy {shipped} on LIBERO-Spatial task {shipped_task.task_id} "
+          f"({shipped_task.language!r}), {args.shipped_trials} trials", flush=True)
+    return eval_main.main(["--checkpoint", str(shipped), "--suite", SUITE, "--tasks", str(shipped_task.task_id),
                            "--trials", str(args.shipped_trials), "--image-size", str(args.shipped_image_size),
                            "--out", str(workdir / "shipped_eval")]
                           + (["--max-steps", str(args.shipped_max_steps)] if args.shipped_max_steps else [])

@@ -268,7 +268,9 @@ def train(config, workdir: str | pathlib.Path, *, batches: Callable[[int], Itera
         pending = None
         with stop_request:
             for step in range(start, num_steps):
+                waited = time.perf_counter()
                 batch = place_on_mesh(next(iterator), setup.mesh)
+                logger.add_input_wait(time.perf_counter() - waited)
                 if step == start:
                     distributed.compile_together(setup.step, state, batch, rng, name=f"svla_train_step_{start}")
                 state, metrics = setup.step(state, batch, rng)

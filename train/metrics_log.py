@@ -1,8 +1,9 @@
 """Training logs: a progress bar, <workdir>/metrics.jsonl, TensorBoard events, and training_curve.png.
 
 metrics.jsonl: one JSON object per logged step: {"step": s, "loss", "learning_rate", "grad_norm",
-"samples_per_s", "time"} where `step` is the index of the batch the loss was computed on (0-based,
-before update s). Resuming from step r drops the lines with step >= r first, so the file keeps one
+"samples_per_s", "input_wait", "time"} where `step` is the index of the batch the loss was computed on (0-based,
+before update s) and `input_wait` the fraction of the wall time since the previous line that the loop spent
+waiting for batches (near 1: the data pipeline, not the device, sets the pace). Resuming from step r drops the lines with step >= r first, so the file keeps one
 continuous curve. TensorBoard scalars go to <workdir>/tensorboard (purged from step r on resume).
 Only process 0 writes.
 """
@@ -28,6 +29,7 @@ class MetricsLogger:
         self.log_every = max(1, int(log_every))
         self.active = jax.process_index() == 0
         self._last_time, self._last_step = time.time(), start_step
+        self._input_wait = 0.0
         self._bar = self._writer = None
         if not self.active:
             return
@@ -45,6 +47,10 @@ class MetricsLogger:
 
             self._bar = tqdm(total=num_steps, initial=start_step, unit="step", dynamic_ncols=True)
 
+    def add_input_wait(self, seconds: float) -> None:
+        """Time the loop spent blocked on the next batch (reported per logged line as a fraction)."""
+        self._input_wait += seconds
+
     def log(self, step: int, metrics: dict) -> None:
         """`metrics` of the update on batch `step` (host floats)."""
         if not self.active:
@@ -55,10 +61,11 @@ class MetricsLogger:
             if self._bar is not None:
                 self._bar.update(1)
             return
-        rate = done * self.batch_size / max(now - self._last_time, 1e-9)
-        self._last_time, self._last_step = now, step + 1
+        elapsed = max(now - self._last_time, 1e-9)
+        rate = done * self.batch_size / elapsed
         record = {"step": step, **{k: float(v) for k, v in metrics.items()}, "samples_per_s": round(rate, 3),
-                  "time": round(now, 3)}
+                  "input_wait": round(min(1.0, self._input_wait / elapsed), 3), "time": round(now, 3)}
+        self._last_time, self._last_step, self._input_wait = now, step + 1, 0.0
         self._file.write(json.dumps(record) + "\n")
         self._file.flush()
         for key, value in record.items():

@@ -30,7 +30,7 @@ SHARED_ARRAY_BYTES = 1 << 20
 MANIFEST = "pack.json"
 
 
-def _large_fields(mj_model) -> dict[str, np.ndarray]:
+def _large_fields(mj_model, min_bytes: int = SHARED_ARRAY_BYTES) -> dict[str, np.ndarray]:
     fields = {}
     for name in dir(mj_model):
         if name.startswith("_"):
@@ -39,7 +39,7 @@ def _large_fields(mj_model) -> dict[str, np.ndarray]:
             value = getattr(mj_model, name)
         except Exception:  # noqa: BLE001  (properties that raise for some models)
             continue
-        if isinstance(value, np.ndarray) and value.nbytes >= SHARED_ARRAY_BYTES and value.flags.writeable:
+        if isinstance(value, np.ndarray) and value.nbytes >= min_bytes and value.flags.writeable:
             fields[name] = value
     return fields
 
@@ -61,22 +61,24 @@ def _read_parts(directory: pathlib.Path, names: list[str]) -> bytes:
     return b"".join((directory / n).read_bytes() for n in names)
 
 
-def pack(suite: str, task_ids, out, cache_dir=None, part_mb: float = 48.0) -> pathlib.Path:
-    """Packs the cached scenes of `task_ids` of `suite` into `out`; returns the manifest's path."""
+def pack(suite: str, task_ids, out, cache_dir=None, part_mb: float = 48.0,
+         min_shared_bytes: int = SHARED_ARRAY_BYTES) -> pathlib.Path:
+    """Packs the cache entries of `task_ids` of `suite` (under cache_dir, default the scene cache) into `out`;
+    returns the manifest's path."""
     import mujoco
 
-    from svla_jax.sim.scene import load_scene
+    from svla_jax.sim.scene import default_cache_dir, load_scene_dir, task_dir
 
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
     part_bytes = int(part_mb * 1e6)
     manifest = {"suite": suite, "arrays": {}, "tasks": {}}
     for task_id in task_ids:
-        scene = load_scene(suite, task_id, cache_dir)
+        scene = load_scene_dir(task_dir(cache_dir or default_cache_dir(), suite, task_id))
         model = scene.mj_model
         fields = {}
         copy = _copy_model(model)
-        for name, value in _large_fields(copy).items():
+        for name, value in _large_fields(copy, min_shared_bytes).items():
             digest = hashlib.sha256(value.tobytes()).hexdigest()
             fields[name] = digest
             if digest not in manifest["arrays"]:
