@@ -31,13 +31,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--image-size", type=int, default=224)
     parser.add_argument("--num-workers", type=int, default=0, help="0: one per CPU core")
     parser.add_argument("--no-augment", action="store_true")
-    parser.add_argument("--cv2-threads", type=int, help="cv2.setNumThreads before the run (OpenCV's own pool, "
-                                                         "beside the pipeline's --num-workers threads)")
+    parser.add_argument("--opencv-threads", type=int, help="data.opencv_threads: cv2.setNumThreads (OpenCV's own "
+                                                            "pool, beside the pipeline's --num-workers threads)")
     args = parser.parse_args(argv)
-    if args.cv2_threads is not None:
-        import cv2  # noqa: PLC0415
-
-        cv2.setNumThreads(args.cv2_threads)
 
     from svla_jax.data.config import DataConfig  # noqa: PLC0415  (imports TensorFlow)
     from svla_jax.data.pipeline import DataPipeline  # noqa: PLC0415
@@ -57,6 +53,7 @@ def main(argv: list[str] | None = None) -> int:
             batch_size=args.batch_size,
             augment=not args.no_augment,
             num_workers=args.num_workers,
+            opencv_threads=args.opencv_threads,
             stats_cache_dir=os.path.join(root, "stats_cache"),
         )
         started = time.perf_counter()
@@ -89,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         "mean_encoded_image_bytes": round(jpeg_bytes),
         "augment": not args.no_augment,
         "num_workers": pipeline.num_workers,
-        "cv2_threads": __import__("cv2").getNumThreads(),
+        "opencv_threads": __import__("cv2").getNumThreads(),
         "cpu_count": os.cpu_count(),
         "timed_batches": args.batches,
         "timed_seconds": round(seconds, 3),

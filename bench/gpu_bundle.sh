@@ -6,7 +6,7 @@
 #   loads them, and warp only loads warp-clang.so when present), with the compiled pieces the TensorFlow-free
 #   data pipeline needs there (dm-tree for tensorflow_datasets, google-crc32c for TFRecord CRCs) and the
 #   pure-Python packages copied from .venv (tensorflow_datasets without its tests and builders, promise,
-#   tensorflow_metadata, toml, immutabledict, ml_collections, absl);
+#   tensorflow_metadata, toml, immutabledict, ml_collections, absl, tensorboardX);
 # - one scene pack per suite of PACK_SUITES (svla_jax/sim/scene_pack.py: a suite's ten scenes in ~45 MB),
 #   PACK_TASKS (comma list, default all) of each;
 # - Warp's compiled CUDA kernels, where .warp_cache/warp_cache.tar.xz exists (`python -m bench.warp_aot`, or
@@ -26,7 +26,7 @@ cat .whl/c*/warp_lang-*.whl.part.* > "$work/warp_lang.whl"
 (cd "$work/site" && unzip -q ../warp_lang.whl && for w in "$OLDPWD"/.whl/c*/*.whl; do unzip -q -o "$w"; done)
 rm -rf "$work/site/warp/bin/warp-clang.so" "$work/site/warp/examples"
 venv_site=$(.venv/bin/python -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')
-for package in tensorflow_datasets promise tensorflow_metadata toml immutabledict ml_collections absl; do
+for package in tensorflow_datasets promise tensorflow_metadata toml immutabledict ml_collections absl tensorboardX; do
   cp -r "$venv_site/$package" "$work/site/"
 done
 # tfds' dataset builders and tests are most of its 36 MB; the pipeline uses its core, features and protos

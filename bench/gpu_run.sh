@@ -13,7 +13,8 @@
 #   bash bench/gpu_run.sh render  # issue 6 the two-camera render alone at 2048 worlds: mesh BVH builders x block sizes
 #   bash bench/gpu_run.sh learn   # issue 45: expert demonstrations in MJX -> train.main (small config) -> eval.main
 #                                 # on the whole suite -> an export of the checkpoint, each stage resumable
-#                                 # (LEARN_STAGES="demos train eval export"; a later call continues where the
+#                                 # (LEARN_STAGES="demos train eval export", and "probe": the data pipeline
+#                                 # alone; a later call continues where the
 #                                 # last stopped while the machine is warm)
 #   bash bench/gpu_run.sh eval    # closed-loop `python -m eval.main` on the bundle's scene (LIBERO-Spatial task 0),
 #                                 # 50 trials at the protocol's 256 px and step limit, per solver preset; the
@@ -356,6 +357,14 @@ case "$part" in
     for stage in ${LEARN_STAGES:-demos train eval export}; do
       start=$SECONDS
       case "$stage" in
+        probe)  # the data pipeline alone at the small config's shapes (256 px JPEGs to 128 px, batch 128), with
+          # OpenCV's own thread pool as it is and off: does the pipeline keep the train step fed?
+          for threads in default 1; do
+            flag=""; [ "$threads" != default ] && flag="--opencv-threads $threads"
+            timeout 300 python -m bench.data --stored-size 256 --image-size 128 --batch-size 128 --batches 40 \
+              --episodes 32 $flag >> "$OUT/data_probe.jsonl" 2> "$OUT/data_probe.log"
+          done
+          code=$?; cat "$OUT/data_probe.jsonl" ;;
         demos)  # DEMO_EPISODES per task (50), DEMO_IMAGE_SIZE (256, the protocol's), DEMO_WORKERS processes (5)
           timeout "${DEMO_TIMEOUT:-420}" python -m svla_jax.sim.demos --suite "$suite" --sim-cache /root/simcache \
             --episodes-per-task "${DEMO_EPISODES:-50}" --image-size "${DEMO_IMAGE_SIZE:-256}" \

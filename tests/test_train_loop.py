@@ -259,7 +259,7 @@ def test_cli_reports_a_bad_config_key(tmp_path, capsys):
     assert code == 2 and "unknown config key 'train.nope'" in capsys.readouterr().err
     code = main.main(["--config", config_path("semanticvla", "tiyn"), "--workdir", str(tmp_path)])
     err = capsys.readouterr().err
-    assert code == 2 and err.startswith("error: ") and "valid variants: ['', 'tiny']" in err
+    assert code == 2 and err.startswith("error: ") and "valid variants: ['', 'small', 'tiny']" in err
     assert "Traceback" not in err
     # values checked where they are used (the mesh, the optimizer) are config errors too
     code = main.main(["--config", config_path("semanticvla"), "--workdir", str(tmp_path), "--config.mesh.fsdp=3"])

@@ -20,6 +20,8 @@ Fields (defaults are SPEC's full-size LIBERO setting):
   text_pad_id        pad id of text_tokens; None: the tokenizer's pad token (embedded: 0)
   stats_cache_dir    where per-dataset statistics are cached; None: $SVLA_JAX_CACHE or ~/.cache/svla_jax
   num_workers        image-decode threads; 0: one per CPU core
+  opencv_threads     cv2.setNumThreads when the pipeline starts its threads: OpenCV's own pool inside each call,
+                     beside the num_workers threads that each make such calls; None leaves OpenCV's default
   prefetch           batches being prepared ahead of the one returned
 
 `DataConfig.from_mapping(config.data)` accepts an ml_collections ConfigDict or a dict; unknown keys are
@@ -52,6 +54,7 @@ class DataConfig:
     text_pad_id: int | None = None
     stats_cache_dir: str | None = None
     num_workers: int = 0
+    opencv_threads: int | None = None
     prefetch: int = 2
 
     def __post_init__(self):
@@ -68,6 +71,9 @@ class DataConfig:
             value = getattr(self, field)
             if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
                 raise DataConfigError(f"data.{field} must be an integer >= {minimum}, got {value!r}")
+        if self.opencv_threads is not None and (isinstance(self.opencv_threads, bool)
+                                                or not isinstance(self.opencv_threads, int) or self.opencv_threads < 0):
+            raise DataConfigError(f"data.opencv_threads must be None or an integer >= 0, got {self.opencv_threads!r}")
         if not isinstance(self.augment, bool):
             raise DataConfigError(f"data.augment must be True or False, got {self.augment!r}")
 

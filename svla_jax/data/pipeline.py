@@ -254,6 +254,10 @@ class DataPipeline:
     def _executor(self) -> concurrent.futures.ThreadPoolExecutor:
         with self._pool_lock:
             if self._pool is None:
+                if self.config.opencv_threads is not None:
+                    import cv2  # noqa: PLC0415
+
+                    cv2.setNumThreads(self.config.opencv_threads)
                 self._pool = concurrent.futures.ThreadPoolExecutor(self.num_workers, thread_name_prefix="svla-data")
             return self._pool
 

@@ -23,6 +23,7 @@ joint_state, action and a string `instruction`, optionally `file_path` and `rewa
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import os
 import pathlib
@@ -150,6 +151,34 @@ def _episode_example(episode: Episode, encoding_format: str, jpeg_quality: int) 
     }
 
 
+@contextlib.contextmanager
+def _staged(final_dir: pathlib.Path, overwrite: bool):
+    """A hidden sibling of `final_dir` to write into; removed if the block fails. The block's caller puts it in
+    place with `_publish`."""
+    if final_dir.exists() and not overwrite:
+        raise FileExistsError(f"{final_dir} exists; pass overwrite=True (CLI: --overwrite) to replace it")
+    temp_dir = final_dir.parent / f".{final_dir.name}.incomplete-{uuid.uuid4().hex[:8]}"
+    temp_dir.mkdir(parents=True)
+    try:
+        yield temp_dir
+    except BaseException:
+        shutil.rmtree(temp_dir, ignore_errors=True)
+        raise
+
+
+def _publish(temp_dir: pathlib.Path, final_dir: pathlib.Path, name: str, split: str, shard_lengths, features,
+             description: str | None) -> None:
+    """dataset_info.json and features.json for the shards in `temp_dir`, then `temp_dir` renamed to `final_dir`."""
+    num_bytes = sum(p.stat().st_size for p in temp_dir.glob(f"{name}-{split}.tfrecord-*"))
+    split_info = tfds.core.SplitInfo(name=split, shard_lengths=list(shard_lengths), num_bytes=num_bytes)
+    tfds.folder_dataset.write_metadata(
+        data_dir=temp_dir, features=features, split_infos=[split_info], version=final_dir.name, check_data=False,
+        description=description or f"LIBERO-format RLDS dataset {name} written by svla_jax.data.write")
+    if final_dir.exists():
+        shutil.rmtree(final_dir)
+    temp_dir.rename(final_dir)
+
+
 def write_dataset(
     episodes: Iterable[Episode],
     data_dir: str | os.PathLike,
@@ -176,11 +205,7 @@ def write_dataset(
     if episodes_per_shard < 1:
         raise ValueError(f"episodes_per_shard must be >= 1, got {episodes_per_shard}")
     final_dir = pathlib.Path(data_dir) / name / version
-    if final_dir.exists() and not overwrite:
-        raise FileExistsError(f"{final_dir} exists; pass overwrite=True (CLI: --overwrite) to replace it")
-    temp_dir = final_dir.parent / f".{version}.incomplete-{uuid.uuid4().hex[:8]}"
-    temp_dir.mkdir(parents=True)
-    try:
+    with _staged(final_dir, overwrite) as temp_dir:
         features = None
         image_shape = None
         serializer = None
@@ -214,25 +239,9 @@ def write_dataset(
         if writer is None:
             raise EpisodeFormatError(f"no episodes were given for dataset {name!r}; nothing to write")
         writer.close()
-        num_bytes = 0
-        for shard_index, path in enumerate(shard_paths):
-            num_bytes += path.stat().st_size
+        for path in shard_paths:
             path.rename(f"{path}-of-{len(shard_paths):05d}")
-        split_info = tfds.core.SplitInfo(name=split, shard_lengths=shard_lengths, num_bytes=num_bytes)
-        tfds.folder_dataset.write_metadata(
-            data_dir=temp_dir,
-            features=features,
-            split_infos=[split_info],
-            version=version,
-            check_data=False,
-            description=description or f"LIBERO-format RLDS dataset {name} written by svla_jax.data.write",
-        )
-        if final_dir.exists():
-            shutil.rmtree(final_dir)
-        temp_dir.rename(final_dir)
-    except BaseException:
-        shutil.rmtree(temp_dir, ignore_errors=True)
-        raise
+        _publish(temp_dir, final_dir, name, split, shard_lengths, features, description)
     return final_dir
 
 
@@ -249,8 +258,6 @@ def merge_datasets(parts: list[str | os.PathLike], data_dir: str | os.PathLike, 
     if not parts:
         raise EpisodeFormatError(f"no parts were given for dataset {name!r}; nothing to write")
     final_dir = pathlib.Path(data_dir) / name / version
-    if final_dir.exists() and not overwrite:
-        raise FileExistsError(f"{final_dir} exists; pass overwrite=True (CLI: --overwrite) to replace it")
     builders = [tfds.builder_from_directory(str(p)) for p in parts]
     features = builders[0].info.features
     for part, builder in zip(parts[1:], builders[1:]):
@@ -258,24 +265,11 @@ def merge_datasets(parts: list[str | os.PathLike], data_dir: str | os.PathLike, 
             raise EpisodeFormatError(f"{part} declares other features than {parts[0]}; parts must share them")
     shards = [(p / f, n) for p, b in zip(parts, builders)
               for f, n in zip(b.info.splits[split].filenames, b.info.splits[split].shard_lengths)]
-    temp_dir = final_dir.parent / f".{version}.incomplete-{uuid.uuid4().hex[:8]}"
-    temp_dir.mkdir(parents=True)
-    try:
-        num_bytes = 0
+    with _staged(final_dir, overwrite) as temp_dir:
         for index, (path, _) in enumerate(shards):
-            target = temp_dir / f"{name}-{split}.tfrecord-{index:05d}-of-{len(shards):05d}"
-            os.link(path, target)  # hard links: the parts stay whole until the merged dataset is in place
-            num_bytes += target.stat().st_size
-        split_info = tfds.core.SplitInfo(name=split, shard_lengths=[n for _, n in shards], num_bytes=num_bytes)
-        tfds.folder_dataset.write_metadata(
-            data_dir=temp_dir, features=features, split_infos=[split_info], version=version, check_data=False,
-            description=description or f"LIBERO-format RLDS dataset {name} written by svla_jax.data.write")
-        if final_dir.exists():
-            shutil.rmtree(final_dir)
-        temp_dir.rename(final_dir)
-    except BaseException:
-        shutil.rmtree(temp_dir, ignore_errors=True)
-        raise
+            # hard links: the parts stay whole until the merged dataset is in place
+            os.link(path, temp_dir / f"{name}-{split}.tfrecord-{index:05d}-of-{len(shards):05d}")
+        _publish(temp_dir, final_dir, name, split, [n for _, n in shards], features, description)
     for part in parts:
         shutil.rmtree(part, ignore_errors=True)
     return final_dir
