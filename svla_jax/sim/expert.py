@@ -37,6 +37,7 @@ POSITION_SCALE = 0.05  # m per unit of arm command (robosuite's OSC_POSE output_
 ROTATION_SCALE = 0.5  # rad per unit
 MAX_GRIPPER_SPAN = 0.075  # m: widest side the open Panda hand grasps across with margin
 VESSEL_WORDS = ("bowl", "mug", "cup", "ramekin")
+RIM_SIDES = 8  # directions around a vessel that a rim grasp may take
 
 
 class UnsupportedTaskError(ValueError):
@@ -60,9 +61,9 @@ class ExpertPlan:
     target_half_extent: np.ndarray  # (S, 3) place target's box half sizes (body: its frame; site: its size)
     target_center_offset: np.ndarray  # (S, 3)
     place_inside: np.ndarray  # bool (S,): In(a, region): lower into the region, else set on top
-    obstacle_body: np.ndarray  # int (O,) the task's other objects and fixtures, kept clear of when grasping
-    obstacle_half_extent: np.ndarray  # (O, 3) their boxes in their body frames
-    obstacle_center_offset: np.ndarray  # (O, 3)
+    obstacle_geom: np.ndarray  # int (O,) collision geoms of the other objects and fixtures, kept clear of
+    obstacle_half_extent: np.ndarray  # (O, 3) each geom's box half sizes in the geom's frame
+    obstacle_center_offset: np.ndarray  # (O, 3) the box centre in the geom's frame
     floor_z: float  # lowest height a fingertip may be sent to
 
     @property
@@ -99,6 +100,19 @@ def body_box(mj_model, mj_data, body: int) -> tuple[np.ndarray, np.ndarray]:
     points = np.concatenate(points)
     low, high = points.min(0), points.max(0)
     return (low + high) / 2.0, (high - low) / 2.0
+
+
+def geom_box(mj_model, geom: int) -> tuple[np.ndarray, np.ndarray]:
+    """(centre, half sizes) of a collision geom's box in the geom's own frame (meshes: their vertices' box)."""
+    import mujoco
+
+    if mj_model.geom_type[geom] == mujoco.mjtGeom.mjGEOM_MESH:
+        mesh = mj_model.geom_dataid[geom]
+        start, count = mj_model.mesh_vertadr[mesh], mj_model.mesh_vertnum[mesh]
+        vertices = mj_model.mesh_vert[start:start + count]
+        low, high = vertices.min(0), vertices.max(0)
+        return (low + high) / 2.0, (high - low) / 2.0
+    return np.array(mj_model.geom_aabb[geom][:3]), np.array(mj_model.geom_aabb[geom][3:])
 
 
 def _settled_data(scene):
@@ -139,9 +153,10 @@ def plan_task(scene) -> ExpertPlan:
         rows.append((body, rim, half, centre, target_body, target_site, target_half, target_centre,
                      kind == "in_site", up))
     columns = list(zip(*rows))
-    moved = set(columns[0])
-    obstacles = [int(i) for i in meta["object_body_ids"].values() if int(i) not in moved]
-    boxes = [body_box(model, data, b) for b in obstacles]
+    moved = {int(model.body_rootid[b]) for b in columns[0]}
+    others = {int(model.body_rootid[int(i)]) for i in meta["object_body_ids"].values()} - moved
+    obstacles = [g for root in sorted(others) for g in _collision_geoms(model, root)]
+    boxes = [geom_box(model, g) for g in obstacles]
     return ExpertPlan(
         task=f"{scene.task.suite}/{scene.task.task_id}", eef_site=int(meta["eef_site_id"]),
         gripper_qpos=np.asarray(meta["gripper_qpos_adr"]),
@@ -151,7 +166,7 @@ def plan_task(scene) -> ExpertPlan:
         target_half_extent=np.asarray(columns[6], np.float32),
         target_center_offset=np.asarray(columns[7], np.float32), place_inside=np.asarray(columns[8], bool),
         up_axis=np.asarray(columns[9], np.int32),
-        obstacle_body=np.asarray(obstacles, np.int32).reshape(-1),
+        obstacle_geom=np.asarray(obstacles, np.int32).reshape(-1),
         obstacle_half_extent=np.asarray([h for _, h in boxes], np.float32).reshape(-1, 3),
         obstacle_center_offset=np.asarray([c for c, _ in boxes], np.float32).reshape(-1, 3),
         floor_z=float(_floor_height(model, data)))
@@ -183,7 +198,7 @@ class SceneReading(NamedTuple):
     body_rot: jax.Array  # (S, 3, 3)
     target_pos: jax.Array  # (S, 3) place target's frame origin
     target_rot: jax.Array  # (S, 3, 3)
-    obstacle_pos: jax.Array  # (O, 3)
+    obstacle_pos: jax.Array  # (O, 3) obstacle geoms' frames
     obstacle_rot: jax.Array  # (O, 3, 3)
 
 
@@ -211,7 +226,8 @@ def read_scene(plan: ExpertPlan, data) -> SceneReading:
     return SceneReading(eef_pos=site_xpos[plan.eef_site], eef_rot=site_xmat[plan.eef_site],
                         gripper_qpos=jnp.asarray(data.qpos)[plan.gripper_qpos], body_pos=xpos[plan.body],
                         body_rot=body_rot, target_pos=target_pos, target_rot=target_rot,
-                        obstacle_pos=xpos[plan.obstacle_body], obstacle_rot=_quat_to_matrix(xquat[plan.obstacle_body]))
+                        obstacle_pos=jnp.asarray(data.geom_xpos)[plan.obstacle_geom],
+                        obstacle_rot=jnp.asarray(data.geom_xmat).reshape(-1, 3, 3)[plan.obstacle_geom])
 
 
 class Memory(NamedTuple):
@@ -226,7 +242,7 @@ class Memory(NamedTuple):
     prev_z: jax.Array  # () the hand's height at the previous step (a stalled descent has met a surface)
     prev_obj: jax.Array  # (3,) the object's centre at the previous step (a carried object swings)
     grasp_z: jax.Array  # () the hand's height when it closed: carrying starts at least a little above it
-    rim_noise: jax.Array  # (4,) float32: random preference among the rim's four grasp sides (ties broken by it)
+    rim_noise: jax.Array  # (RIM_SIDES,) float32: random preference among the rim's grasp sides (breaks ties)
     jitter: jax.Array  # (3,) grasp point perturbation (m)
     place_jitter: jax.Array  # (2,) place point perturbation (m)
     carry_lift: jax.Array  # () extra carry height (m)
@@ -241,7 +257,7 @@ def init_memory(plan: ExpertPlan, key: jax.Array, perturb: float = 1.0) -> Memor
         subtask=jnp.zeros((), jnp.int32), phase=jnp.zeros((), jnp.int32), timer=jnp.zeros((), jnp.int32),
         retries=jnp.zeros((), jnp.int32), integral=jnp.zeros(3, jnp.float32), side=jnp.zeros((), jnp.int32),
         prev_z=jnp.zeros((), jnp.float32), prev_obj=jnp.zeros(3, jnp.float32), grasp_z=jnp.zeros((), jnp.float32),
-        rim_noise=perturb * jax.random.uniform(keys[0], (4,), maxval=0.01),
+        rim_noise=perturb * jax.random.uniform(keys[0], (RIM_SIDES,), maxval=0.01),
         jitter=perturb * jax.random.uniform(keys[1], (3,), minval=-1.0, maxval=1.0) * jnp.array([0.004, 0.004, 0.003]),
         place_jitter=perturb * jax.random.uniform(keys[2], (2,), minval=-0.006, maxval=0.006),
         carry_lift=perturb * jax.random.uniform(keys[3], (), minval=0.0, maxval=0.03),
@@ -300,23 +316,26 @@ def act(plan: ExpertPlan, memory: Memory, scene: SceneReading) -> tuple[jax.Arra
                            - jnp.sort(jnp.where(horizontal, half, jnp.inf))[1]) < 0.004
     base_yaw = jnp.float32(np.pi / 2)  # the reset posture's finger axis (world y)
 
-    # rim grasp: the side (+-x, +-y of the object's centre) whose outer finger is furthest from the other
-    # objects, the finger axis radial there
+    # rim grasp: of RIM_SIDES directions around the vessel, the one whose outer finger, at the fingertips'
+    # height, is furthest from every other object's collision geoms (a bowl in a drawer has room on two
+    # sides only); the finger axis radial there
     radius = jnp.maximum(obj_half[0], obj_half[1])
-    sides = jnp.array([[0.0, 1.0], [0.0, -1.0], [1.0, 0.0], [-1.0, 0.0]])
-    outer_finger = obj_centre[:2] + sides * (radius + 0.035)
-    obs_centre, obs_half = jax.vmap(_world_box)(scene.obstacle_pos, scene.obstacle_rot,
-                                                 jnp.asarray(plan.obstacle_center_offset),
-                                                 jnp.asarray(plan.obstacle_half_extent))
-    gaps = jnp.maximum(jnp.abs(outer_finger[:, None] - obs_centre[None, :, :2]) - obs_half[None, :, :2], 0.0)
-    tall = (obs_centre[:, 2] + obs_half[:, 2]) > obj_top - 0.04  # obstacles a finger at rim height can hit
-    clearance = jnp.min(jnp.where(tall[None], jnp.linalg.norm(gaps, axis=-1), 1.0), axis=1, initial=1.0)
-    # sides along y need no wrist turn; the side facing the robot folds the arm near its joint limits
-    preference = jnp.array([0.01, 0.01, 0.005, -0.02])
+    angles = jnp.arange(RIM_SIDES) * (2 * jnp.pi / RIM_SIDES)
+    sides = jnp.stack([jnp.cos(angles), jnp.sin(angles)], -1)
+    finger_z = obj_top - 0.035
+    outer_finger = jnp.concatenate([obj_centre[:2] + sides * (radius + 0.03),
+                                    jnp.full((RIM_SIDES, 1), finger_z)], -1)  # [sides, 3]
+    local = jnp.einsum("oji,soj->soi", scene.obstacle_rot,
+                       outer_finger[:, None] - scene.obstacle_pos[None]) - jnp.asarray(plan.obstacle_center_offset)
+    gaps = jnp.maximum(jnp.abs(local) - jnp.asarray(plan.obstacle_half_extent), 0.0)
+    clearance = jnp.min(jnp.linalg.norm(gaps, axis=-1), axis=1, initial=1.0) if plan.obstacle_geom.size else \
+        jnp.ones(RIM_SIDES)
+    # sides along y need no wrist turn; the sides facing the robot fold the arm near its joint limits
+    preference = 0.01 * jnp.abs(sides[:, 1]) - 0.03 * jnp.maximum(-sides[:, 0], 0.0) ** 2
     side = jnp.where(memory.phase == APPROACH,
-                     jnp.argmax(jnp.minimum(clearance, 0.04) + preference + memory.rim_noise), memory.side)
+                     jnp.argmax(jnp.minimum(clearance, 0.03) + preference + memory.rim_noise), memory.side)
     rim_dir = jnp.concatenate([sides[side], jnp.zeros(1)])
-    rim_yaw = jnp.where(side < 2, jnp.pi / 2, jnp.pi)
+    rim_yaw = _finger_yaw(angles[side])
     # the rim point in the vessel's own frame: it may sit tilted (a bowl resting on a ramekin)
     up_index = jnp.asarray(plan.up_axis)[i]
     up = obj_rot[:, up_index] * jnp.sign(obj_rot[2, up_index])
