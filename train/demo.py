@@ -52,6 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     from svla_jax.sim import cpu_flags
 
     cpu_flags.apply()  # MJX on the CPU: before JAX starts
+    cpu_flags.quiet_warp()  # Warp's per-module load lines
     from svla_jax.config_loader import load_config
     from svla_jax.sim import demos
     from svla_jax.sim.tasks import get_task
