@@ -297,6 +297,42 @@ def _world_box(pos, rot, centre, half):
     return pos + rot @ centre, jnp.abs(rot) @ half
 
 
+def _rim_grasp(plan: ExpertPlan, scene: SceneReading, memory: Memory, obj_centre, obj_rot, half, obj_half):
+    """(grasp point, hand yaw, side index) of a rim grasp on the current subtask's vessel.
+
+    Of RIM_SIDES directions around the vessel, the one whose outer finger, at the fingertips' height, is
+    furthest from every other object's collision geoms (a bowl in a drawer has room on two sides only); the
+    finger axis radial there. The side is chosen while approaching and kept from the descent on.
+    """
+    i = memory.subtask
+    obj_top = obj_centre[2] + obj_half[2]
+    radius = jnp.maximum(obj_half[0], obj_half[1])
+    angles = jnp.arange(RIM_SIDES) * (2 * jnp.pi / RIM_SIDES)
+    sides = jnp.stack([jnp.cos(angles), jnp.sin(angles)], -1)
+    outer_finger = jnp.concatenate([obj_centre[:2] + sides * (radius + 0.03),
+                                    jnp.full((RIM_SIDES, 1), obj_top - 0.035)], -1)  # [sides, 3]
+    if plan.obstacle_geom.size:
+        local = jnp.einsum("oji,soj->soi", scene.obstacle_rot, outer_finger[:, None] - scene.obstacle_pos[None])
+        gaps = jnp.maximum(jnp.abs(local - jnp.asarray(plan.obstacle_center_offset))
+                           - jnp.asarray(plan.obstacle_half_extent), 0.0)
+        clearance = jnp.min(jnp.linalg.norm(gaps, axis=-1), axis=1)
+    else:
+        clearance = jnp.ones(RIM_SIDES)
+    # sides along y need no wrist turn; the sides facing the robot fold the arm near its joint limits
+    preference = 0.01 * jnp.abs(sides[:, 1]) - 0.03 * jnp.maximum(-sides[:, 0], 0.0) ** 2
+    side = jnp.where(memory.phase == APPROACH,
+                     jnp.argmax(jnp.minimum(clearance, 0.03) + preference + memory.rim_noise), memory.side)
+    rim_dir = jnp.concatenate([sides[side], jnp.zeros(1)])
+    # the rim point in the vessel's own frame: it may sit tilted (a bowl resting on a ramekin)
+    up_index = jnp.asarray(plan.up_axis)[i]
+    up = obj_rot[:, up_index] * jnp.sign(obj_rot[2, up_index])
+    local_radius = jnp.max(jnp.where(jnp.arange(3) == up_index, 0.0, half))
+    radial = rim_dir - jnp.dot(rim_dir, up) * up
+    radial = radial / jnp.linalg.norm(radial)
+    point = obj_centre + (local_radius - 0.012) * radial + (half[up_index] - 0.022) * up
+    return point, _finger_yaw(angles[side]), side
+
+
 def act(plan: ExpertPlan, memory: Memory, scene: SceneReading) -> tuple[jax.Array, Memory]:
     """One control step for one world: (7,) LIBERO command and the updated memory."""
     i = memory.subtask
@@ -316,33 +352,7 @@ def act(plan: ExpertPlan, memory: Memory, scene: SceneReading) -> tuple[jax.Arra
                            - jnp.sort(jnp.where(horizontal, half, jnp.inf))[1]) < 0.004
     base_yaw = jnp.float32(np.pi / 2)  # the reset posture's finger axis (world y)
 
-    # rim grasp: of RIM_SIDES directions around the vessel, the one whose outer finger, at the fingertips'
-    # height, is furthest from every other object's collision geoms (a bowl in a drawer has room on two
-    # sides only); the finger axis radial there
-    radius = jnp.maximum(obj_half[0], obj_half[1])
-    angles = jnp.arange(RIM_SIDES) * (2 * jnp.pi / RIM_SIDES)
-    sides = jnp.stack([jnp.cos(angles), jnp.sin(angles)], -1)
-    finger_z = obj_top - 0.035
-    outer_finger = jnp.concatenate([obj_centre[:2] + sides * (radius + 0.03),
-                                    jnp.full((RIM_SIDES, 1), finger_z)], -1)  # [sides, 3]
-    local = jnp.einsum("oji,soj->soi", scene.obstacle_rot,
-                       outer_finger[:, None] - scene.obstacle_pos[None]) - jnp.asarray(plan.obstacle_center_offset)
-    gaps = jnp.maximum(jnp.abs(local) - jnp.asarray(plan.obstacle_half_extent), 0.0)
-    clearance = jnp.min(jnp.linalg.norm(gaps, axis=-1), axis=1, initial=1.0) if plan.obstacle_geom.size else \
-        jnp.ones(RIM_SIDES)
-    # sides along y need no wrist turn; the sides facing the robot fold the arm near its joint limits
-    preference = 0.01 * jnp.abs(sides[:, 1]) - 0.03 * jnp.maximum(-sides[:, 0], 0.0) ** 2
-    side = jnp.where(memory.phase == APPROACH,
-                     jnp.argmax(jnp.minimum(clearance, 0.03) + preference + memory.rim_noise), memory.side)
-    rim_dir = jnp.concatenate([sides[side], jnp.zeros(1)])
-    rim_yaw = _finger_yaw(angles[side])
-    # the rim point in the vessel's own frame: it may sit tilted (a bowl resting on a ramekin)
-    up_index = jnp.asarray(plan.up_axis)[i]
-    up = obj_rot[:, up_index] * jnp.sign(obj_rot[2, up_index])
-    local_radius = jnp.max(jnp.where(jnp.arange(3) == up_index, 0.0, half))
-    radial = rim_dir - jnp.dot(rim_dir, up) * up
-    radial = radial / jnp.linalg.norm(radial)
-    rim_point = obj_centre + (local_radius - 0.012) * radial + (half[up_index] - 0.022) * up
+    rim_point, rim_yaw, side = _rim_grasp(plan, scene, memory, obj_centre, obj_rot, half, obj_half)
     top_depth = jnp.clip(obj_half[2] * 2 * 0.5, 0.008, 0.035)
     top_point = obj_centre.at[2].set(jnp.maximum(obj_top - top_depth, plan.floor_z + 0.012))
     grasp_point = jnp.where(rim, rim_point, top_point) + memory.jitter
@@ -365,8 +375,8 @@ def act(plan: ExpertPlan, memory: Memory, scene: SceneReading) -> tuple[jax.Arra
     place_xy = tgt_centre[:2] + memory.place_jitter + hand_from_centre[:2]
     place_point = jnp.concatenate([place_xy, (drop_bottom + hand_above_bottom)[None]])
     # carried with its bottom above the target and 10 cm above the surface (clear of the other objects)
-    clearance = jnp.maximum(tgt_top + 0.05, plan.floor_z + 0.10) + memory.carry_lift
-    carry_z = jnp.maximum(clearance + hand_above_bottom, memory.grasp_z + 0.06)
+    carry_bottom = jnp.maximum(tgt_top + 0.05, plan.floor_z + 0.10) + memory.carry_lift
+    carry_z = jnp.maximum(carry_bottom + hand_above_bottom, memory.grasp_z + 0.06)
 
     phase, timer = memory.phase, memory.timer
     pos, gripper = scene.eef_pos, scene.gripper_qpos
