@@ -31,8 +31,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--image-size", type=int, default=224)
     parser.add_argument("--num-workers", type=int, default=0, help="0: one per CPU core")
     parser.add_argument("--no-augment", action="store_true")
-    parser.add_argument("--opencv-threads", type=int, help="data.opencv_threads: cv2.setNumThreads (OpenCV's own "
-                                                            "pool, beside the pipeline's --num-workers threads)")
+    parser.add_argument("--opencv-threads", type=int, default=1,
+                        help="data.opencv_threads: cv2.setNumThreads (OpenCV's own pool, beside the pipeline's "
+                             "--num-workers threads; 0: OpenCV's default, one per core)")
     args = parser.parse_args(argv)
 
     from svla_jax.data.config import DataConfig  # noqa: PLC0415  (imports TensorFlow)
@@ -53,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
             batch_size=args.batch_size,
             augment=not args.no_augment,
             num_workers=args.num_workers,
-            opencv_threads=args.opencv_threads,
+            opencv_threads=args.opencv_threads or None,
             stats_cache_dir=os.path.join(root, "stats_cache"),
         )
         started = time.perf_counter()

@@ -359,10 +359,9 @@ case "$part" in
       case "$stage" in
         probe)  # the data pipeline alone at the small config's shapes (256 px JPEGs to 128 px, batch 128), with
           # OpenCV's own thread pool as it is and off: does the pipeline keep the train step fed?
-          for threads in default 1; do
-            flag=""; [ "$threads" != default ] && flag="--opencv-threads $threads"
+          for threads in 0 1; do  # 0: OpenCV's own pool at its default size (one thread per core)
             timeout 300 python -m bench.data --stored-size 256 --image-size 128 --batch-size 128 --batches 40 \
-              --episodes 32 $flag >> "$OUT/data_probe.jsonl" 2> "$OUT/data_probe.log"
+              --episodes 32 --opencv-threads "$threads" >> "$OUT/data_probe.jsonl" 2> "$OUT/data_probe.log"
           done
           code=$?; cat "$OUT/data_probe.jsonl" ;;
         demos)  # DEMO_EPISODES per task (50), DEMO_IMAGE_SIZE (256, the protocol's), DEMO_WORKERS processes (5)

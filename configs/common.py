@@ -77,7 +77,7 @@ def semanticvla() -> ml_collections.ConfigDict:
     config.data = ml_collections.ConfigDict(dict(
         data_dir="", datasets="libero_4_task_suites", weights=None, augment=True,
         llm_tokenizer_dir=None, text_tokenizer_dir=None, llm_pad_id=None, text_pad_id=None,
-        stats_cache_dir=None, num_workers=0, opencv_threads=None, prefetch=2,
+        stats_cache_dir=None, num_workers=0, opencv_threads=1, prefetch=2,
     ))
     # svla_jax/sharding.py: mesh axes ('data', 'fsdp'); -1 takes the remaining devices.
     config.mesh = ml_collections.ConfigDict(dict(data=-1, fsdp=1, min_fsdp_size=2**18, rules=[]))

@@ -154,6 +154,8 @@ def test_config_errors(good_dir, tmp_path):
         DataConfig.from_mapping({"data_dir": "x", "chunk": 8})
     with pytest.raises(DataConfigError, match="data.chunk_size must be an integer >= 1"):
         DataConfig(data_dir="x", chunk_size=0)
+    with pytest.raises(DataConfigError, match=r"data.opencv_threads must be None or an integer >= 0, got -1"):
+        DataConfig(data_dir="x", opencv_threads=-1)
     with pytest.raises(DataConfigError, match="data.weights has 1 entries but data.datasets expands to 2"):
         DataPipeline(_config(good_dir, tmp_path, datasets="good_a,good_b", weights=(1.0,)), process_index=0, process_count=1)
     with pytest.raises(DataConfigError, match="not divisible by the 3 processes"):

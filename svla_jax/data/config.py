@@ -20,8 +20,9 @@ Fields (defaults are SPEC's full-size LIBERO setting):
   text_pad_id        pad id of text_tokens; None: the tokenizer's pad token (embedded: 0)
   stats_cache_dir    where per-dataset statistics are cached; None: $SVLA_JAX_CACHE or ~/.cache/svla_jax
   num_workers        image-decode threads; 0: one per CPU core
-  opencv_threads     cv2.setNumThreads when the pipeline starts its threads: OpenCV's own pool inside each call,
-                     beside the num_workers threads that each make such calls; None leaves OpenCV's default
+  opencv_threads     cv2.setNumThreads when the pipeline starts its threads (default 1): the num_workers threads
+                     already run one image each, and OpenCV's own pool inside every call would put up to
+                     cores x cores threads on the cores; None leaves OpenCV's default (one per core)
   prefetch           batches being prepared ahead of the one returned
 
 `DataConfig.from_mapping(config.data)` accepts an ml_collections ConfigDict or a dict; unknown keys are
@@ -54,7 +55,7 @@ class DataConfig:
     text_pad_id: int | None = None
     stats_cache_dir: str | None = None
     num_workers: int = 0
-    opencv_threads: int | None = None
+    opencv_threads: int | None = 1
     prefetch: int = 2
 
     def __post_init__(self):
