@@ -369,10 +369,21 @@ case "$part" in
             --episodes-per-task "${DEMO_EPISODES:-50}" --image-size "${DEMO_IMAGE_SIZE:-256}" \
             --workers "${DEMO_WORKERS:-5}" --out "$data" --no-progress > "$OUT/demos_$suite.log" 2>&1
           code=$?; cp "$data/demos_$suite.json" "$OUT/" 2>/dev/null ;;
-        train)  # TRAIN_TIMEOUT seconds at most; SIGTERM saves the step in flight, and the next call resumes it
+        train)  # TRAIN_TIMEOUT seconds at most; SIGTERM saves the step in flight, and the next call resumes it.
+          # TRAIN_SECONDS: size the run (num_steps = decay_steps) to what fits that long: the data pipeline's
+          # pace measured first (30 batches at the small config's shapes), capped at TRAIN_MAX_STEPS_PER_S
+          sized=""
+          if [ -n "${TRAIN_SECONDS:-}" ] && [ ! -d "$run/checkpoints" ]; then
+            rate=$(timeout 120 python -m bench.data --stored-size 256 --image-size 128 --batch-size 128 --batches 30 \
+              --episodes 32 --opencv-threads 1 2>> "$OUT/data_probe.log" | tee -a "$OUT/data_probe.jsonl" \
+              | python3 -c "import json,sys; print(json.loads(sys.stdin.read().splitlines()[-1])['samples_per_s'])")
+            steps=$(python3 -c "print(int(min(${rate:-600} / 128, ${TRAIN_MAX_STEPS_PER_S:-30}) * $TRAIN_SECONDS * 0.85) // 50 * 50)")
+            sized="--config.train.num_steps=$steps --config.train.decay_steps=$steps"
+            echo "train: data pipeline $rate samples/s -> $steps steps in $TRAIN_SECONDS s" >> "$OUT/status.txt"
+          fi
           timeout "${TRAIN_TIMEOUT:-480}" python -m train.main --config "$config" --workdir "$run" --no_progress \
             --config.data.data_dir="$data" --config.data.datasets="libero_${suite}_no_noops" \
-            ${TRAIN_ARGS:-} > "$OUT/train_$tag.log" 2>&1
+            $sized ${TRAIN_ARGS:-} > "$OUT/train_$tag.log" 2>&1
           code=$?; cp "$run/metrics.jsonl" "$run/training_curve.png" "$OUT/" 2>/dev/null ;;
         eval)  # the protocol (SPEC section 4) on every task of the suite, EVAL_WORKERS processes sharing the GPU
           timeout "${EVAL_TIMEOUT:-480}" python -m eval.main --checkpoint "$run" --suite "$suite" \

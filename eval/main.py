@@ -20,6 +20,7 @@ import argparse
 import os
 import pathlib
 import sys
+import time
 
 def parse(argv: list[str]):
     from svla_jax.config_loader import split_config_args
@@ -35,6 +36,10 @@ def parse(argv: list[str]):
     p.add_argument("--suite", default="spatial", help="spatial, object, goal, 10 (or libero_*), or all")
     p.add_argument("--tasks", default="all", help="comma-separated task ids or names of the suite, or all")
     p.add_argument("--trials", type=int, default=50, help="trials per task = parallel worlds (protocol: 50)")
+    p.add_argument("--programs", choices=("suite", "task"), default="suite",
+                   help="suite: a process's tasks of one suite run as the worlds of one compiled program where "
+                        "their scenes allow it (LIBERO-Spatial, LIBERO-Goal; the others fall back to task); "
+                        "task: one program per task")
     p.add_argument("--max-steps", type=int, help="control steps after the wait (default: the suite's protocol limit)")
     p.add_argument("--wait-steps", type=int, default=10)
     p.add_argument("--exec-steps", type=int, help="chunk steps executed per policy query (default: the whole chunk)")
@@ -164,13 +169,23 @@ def _worker_slice(spec: str, trials: int) -> range:
     return ranges[int(index)] if int(index) < len(ranges) else range(0)
 
 
+def _program_groups(suite: str, tasks: list[int], args) -> list[tuple[str, list[int]]]:
+    """(suite, tasks) of each compiled program this process runs, in plan order."""
+    from eval.task_eval import program_groups
+
+    groups = program_groups(suite, tasks, args.sim_cache) if args.programs == "suite" else [[t] for t in tasks]
+    return [(suite, group) for group in groups]
+
+
 def _report_line(number: int, total: int, row: dict) -> str:
     return (f"[{number}/{total}] {row['suite']}/{row['task_id']} {row['task']}: {row['successes']}/{row['trials']} "
             f"({100 * row['success_rate']:.0f}%), {row['env_steps_per_s']:.0f} env-steps/s, "
-            f"compile {row['compile_seconds']:.0f} s")
+            + (f"compile {row['compile_seconds']:.0f} s" if len((row.get("program") or {}).get("tasks", [0])) < 2 else
+               f"one program of {len(row['program']['tasks'])} tasks: compile {row['program']['compile_seconds']:.0f} s"))
 
 
 def main(argv: list[str] | None = None) -> int:
+    started = time.perf_counter()
     from svla_jax.sim import cpu_flags
 
     cpu_flags.apply()  # before JAX starts (a no-op once it has)
@@ -247,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
         todo = []
     if todo:
         from eval.policy_loading import PolicyLoadError, load_policy
-        from eval.task_eval import evaluate_task
+        from eval.task_eval import evaluate_tasks
         from svla_jax.config_loader import ConfigError
 
         trial_ids = _worker_slice(args.worker, args.trials) if args.worker else range(args.trials)
@@ -258,35 +273,42 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {error}", file=sys.stderr)
             return 2
         bar = _QueryBar(not args.no_progress)
-        for number, (suite, task) in enumerate(todo, len(rows) + 1):
+        groups = [group for suite in dict.fromkeys(s for s, _ in todo)
+                  for group in _program_groups(suite, [t for s, t in todo if s == suite], args)]
+        number = len(rows)
+        for suite, tasks in groups:
             if not trial_ids:
                 break
-            key = task_key(suite, task)
+            label = f"{suite}/{','.join(map(str, tasks))}"
             try:
-                row, pictures = evaluate_task(policy, suite, task, trial_ids, _options(args),
-                                              progress=bar if bar.enabled else None,
-                                              on_start=lambda n: bar.start(n, f"{suite}/{task}"))
+                results = evaluate_tasks(policy, suite, tasks, trial_ids, _options(args),
+                                         progress=bar if bar.enabled else None,
+                                         on_start=lambda n, label=label: bar.start(n, label))
             except ValueError as error:
                 bar.close()
                 print(f"error: {error}", file=sys.stderr)
                 return 2
             bar.close()
-            row["settings"] = settings
-            if args.worker:
-                import numpy as np
+            for row, pictures in results:
+                key = task_key(suite, row["task_id"])
+                row["settings"] = settings
+                if args.worker:
+                    import numpy as np
 
-                np.savez(out / f"{key}.npz", **pictures)  # before the row: a row means its arrays exist
-            else:
-                row["pictures"] = [p.name for p in save_task_pictures(
-                    out, key, pictures["final_frames"], pictures["success"], pictures["video"])]
-            append_result(out, row)
-            rows.append(row)
-            print(_report_line(number, len(plan), row), flush=True)
+                    np.savez(out / f"{key}.npz", **pictures)  # before the row: a row means its arrays exist
+                else:
+                    row["pictures"] = [p.name for p in save_task_pictures(
+                        out, key, pictures["final_frames"], pictures["success"], pictures["video"])]
+                append_result(out, row)
+                rows.append(row)
+                number += 1
+                print(_report_line(number, len(plan), row), flush=True)
     if args.worker:
         return 0
     meta = {"checkpoint": rows[0]["checkpoint"] if rows else str(pathlib.Path(args.checkpoint).absolute()),
             "step": rows[0]["step"] if rows else None, "suite": args.suite, "trials_per_task": args.trials,
-            "workers": len(workers)}
+            "workers": len(workers), "programs": args.programs,
+            "wall_seconds": time.perf_counter() - started}  # this invocation's, compiles and resumed tasks' loading included
     summary = summarize(rows, meta)
     write_summary(out, summary)
     plot_success_rates(out, rows)

@@ -1,7 +1,9 @@
 """What sits between the environment and the network at evaluation: jittable, pure, batched.
 
-    act = make_act_fn(model, model_config, statistics_entry, prompt, image_size=256, center_crop=True)
+    act = make_act_fn(model, model_config, statistics_entry, prompt, center_crop=True)
     commands = act(params, images, proprio)        # inside the rollout's jit
+    # worlds of several tasks (one program per suite): prompt rows [T, P], world_task int [W] in 0..T-1
+    act = make_act_fn(model, model_config, statistics_entry, prompts, center_crop=True, world_task=world_task)
 
 images  uint8   [W, V, R, R, 3]  the env's cameras (LIBERO's 180-degree flip already applied), R = render size
 proprio float32 [W, 8]           the env's raw proprio (eef pos, axis-angle, gripper qpos)
@@ -31,12 +33,34 @@ from svla_jax.data.normalization import Bounds, normalize, unnormalize
 
 @dataclasses.dataclass(frozen=True)
 class Prompt:
-    """One task's tokenised instruction, shared by all its worlds (rows of length P and M)."""
+    """Tokenised instructions: one task's (rows of length P and M, shared by all its worlds), or T tasks'
+    ([T, P] and [T, M], each world reading its task's row through `world_task`)."""
 
-    prompt_tokens: np.ndarray  # int32 [P] LLM ids of OpenVLA's prompt
-    prompt_mask: np.ndarray  # bool [P]
-    text_tokens: np.ndarray  # int32 [M] SigLIP text ids of the instruction
-    text_mask: np.ndarray  # bool [M]
+    prompt_tokens: np.ndarray  # int32 [P] or [T, P] LLM ids of OpenVLA's prompt
+    prompt_mask: np.ndarray  # bool [P] or [T, P]
+    text_tokens: np.ndarray  # int32 [M] or [T, M] SigLIP text ids of the instruction
+    text_mask: np.ndarray  # bool [M] or [T, M]
+
+    def rows(self) -> dict[str, np.ndarray]:
+        """The four fields as [T, length] arrays (T = 1 for one task)."""
+        return {key: np.atleast_2d(np.asarray(getattr(self, key))) for key in PROMPT_FIELDS}
+
+
+PROMPT_FIELDS = ("prompt_tokens", "prompt_mask", "text_tokens", "text_mask")
+
+
+def _world_rows(prompt: Prompt, world_task) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """(prompt rows [T, ...], world_task int32 [W] or None) after checking that they fit each other."""
+    rows = prompt.rows()
+    tasks = rows["prompt_tokens"].shape[0]
+    if world_task is None:
+        if tasks != 1:
+            raise ValueError(f"{tasks} prompts need world_task, the prompt row of every world")
+        return rows, None
+    world_task = np.asarray(world_task, np.int32)
+    if world_task.ndim != 1 or world_task.min() < 0 or world_task.max() >= tasks:
+        raise ValueError(f"world_task must be a 1-D array of prompt rows in [0, {tasks}), got {world_task}")
+    return rows, world_task
 
 
 def crop_box(render_size: int, center_crop: bool, crop_scale: float = 0.9) -> tuple[int, int]:
@@ -91,11 +115,14 @@ def to_env_actions(normalized: jax.Array, action_bounds: Bounds) -> jax.Array:
                            axis=-1)
 
 
-def make_act_fn(model, model_config, statistics: Mapping, prompt: Prompt, *, center_crop: bool) -> Callable:
+def make_act_fn(model, model_config, statistics: Mapping, prompt: Prompt, *, center_crop: bool,
+                world_task=None) -> Callable:
     """(params, images uint8 [W, V, R, R, 3], proprio [W, 8]) -> LIBERO commands [W, K, 7].
 
-    statistics: one dataset's OpenVLA-format entry ({'action': ..., 'proprio': ...}).
+    statistics: one dataset's OpenVLA-format entry ({'action': ..., 'proprio': ...}); world_task: int [W],
+    the row of `prompt` that each world follows (None: one task's prompt for every world).
     """
+    prompt_rows, world_task = _world_rows(prompt, world_task)
     action_bounds = Bounds.from_statistics(statistics["action"])
     proprio_bounds = Bounds.from_statistics(statistics["proprio"])
     if action_bounds.q01.shape != (model_config.action_dim,):
@@ -108,27 +135,38 @@ def make_act_fn(model, model_config, statistics: Mapping, prompt: Prompt, *, cen
         worlds, views = images.shape[:2]
         if views != model_config.num_images:
             raise ValueError(f"the env renders {views} cameras, the policy takes {model_config.num_images}")
-        rows = lambda a: jnp.broadcast_to(jnp.asarray(a), (worlds,) + a.shape)
+        if world_task is None:
+            rows = {key: jnp.broadcast_to(jnp.asarray(a), (worlds,) + a.shape[1:]) for key, a in prompt_rows.items()}
+        elif world_task.shape[0] != worlds:
+            raise ValueError(f"world_task has {world_task.shape[0]} worlds, the env renders {worlds}")
+        else:
+            rows = {key: jnp.asarray(a)[world_task] for key, a in prompt_rows.items()}
         batch = {"images": preprocess_images(images, size, center_crop),
-                 "proprio": normalize(proprio, proprio_bounds, xp=jnp),
-                 "prompt_tokens": rows(prompt.prompt_tokens), "prompt_mask": rows(prompt.prompt_mask),
-                 "text_tokens": rows(prompt.text_tokens), "text_mask": rows(prompt.text_mask)}
+                 "proprio": normalize(proprio, proprio_bounds, xp=jnp), **rows}
         normalized = model.apply({"params": params}, batch, train=False, instruction=instruction)
         return to_env_actions(normalized, action_bounds)
 
     return act
 
 
-def make_instruction_fn(model, prompt: Prompt) -> Callable:
+def make_instruction_fn(model, prompt: Prompt, world_task=None) -> Callable:
     """(params, worlds) -> the policy's `encode_instruction` output for that many worlds: the text tower
-    and FiLM layers run once, on the one prompt, and the result is tiled, since every world of a task
-    has the same instruction. The rollout calls it before its first query (eval.rollout's `prepare`)."""
+    and FiLM layers run once per distinct prompt (one per task), and each world gets its task's rows. The
+    rollout calls it before its first query (eval.rollout's `prepare`)."""
+    prompt_rows, world_task = _world_rows(prompt, world_task)
 
     def encode(params, worlds: int) -> dict:
-        one = {key: jnp.asarray(getattr(prompt, key))[None]
-               for key in ("prompt_tokens", "prompt_mask", "text_tokens", "text_mask")}
-        instruction = model.apply({"params": params}, one, method="encode_instruction")
-        # rows are [world0 view0, world0 view1, world1 view0, ...]: the one world's views, tiled
-        return jax.tree.map(lambda x: jnp.tile(x, (worlds,) + (1,) * (x.ndim - 1)), instruction)
+        instruction = model.apply({"params": params}, {k: jnp.asarray(a) for k, a in prompt_rows.items()},
+                                  method="encode_instruction")
+        # rows are [task0 view0, task0 view1, task1 view0, ...]; worlds take their task's views, in order
+        task = np.zeros(worlds, np.int32) if world_task is None else world_task
+        if task.shape[0] != worlds:
+            raise ValueError(f"world_task has {task.shape[0]} worlds, the rollout has {worlds}")
+
+        def per_world(x):
+            views = x.shape[0] // prompt_rows["prompt_tokens"].shape[0]
+            return x[(task[:, None] * views + np.arange(views)).reshape(-1)]
+
+        return jax.tree.map(per_world, instruction)
 
     return encode

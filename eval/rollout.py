@@ -21,6 +21,7 @@ from typing import Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 WAIT_ACTION = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0)  # LIBERO's no-op with the gripper open
 
@@ -30,7 +31,8 @@ class Protocol:
     max_steps: int  # control steps after the wait (SPEC section 4: spatial 220, object 280, goal 300, 10 520)
     exec_steps: int  # chunk steps executed per policy query (the whole chunk, K, in the protocol)
     wait_steps: int = 10
-    video_worlds: int = 0  # agentview frames of the first N worlds at every policy query, for the report
+    video_worlds: int | tuple[int, ...] = 0  # agentview frames at every policy query, for the report: of
+    # the first N worlds, or of the worlds listed (one program over several tasks records each task's first)
 
     @property
     def num_queries(self) -> int:
@@ -41,7 +43,7 @@ class RolloutOutput(NamedTuple):
     success: jax.Array  # bool [W]
     success_step: jax.Array  # int32 [W]: control steps (after the wait) to success, -1 if never
     final_frames: jax.Array  # uint8 [W, H, W, 3]: agentview at each world's success (or at the end)
-    video: jax.Array  # uint8 [queries, video_worlds, H, W, 3]: agentview at every policy query
+    video: jax.Array  # uint8 [queries, len(video worlds), H, W, 3]: agentview at every policy query
     bad_action: jax.Array  # bool [W]: the policy produced a non-finite action
     buffer_overflow: jax.Array  # bool [W]: the world outgrew its constraint or contact buffer (Env.buffer_overflow)
 
@@ -63,7 +65,13 @@ def make_rollout(env, act: Callable, protocol: Protocol, progress: Callable[[int
     step_batch = jax.jit(jax.vmap(env.step))
     render = jax.jit(env.render)
     wait_action = jnp.asarray(WAIT_ACTION, jnp.float32)
-    video_worlds = min(protocol.video_worlds, env.num_worlds)
+    if isinstance(protocol.video_worlds, int):
+        video_ids = tuple(range(min(protocol.video_worlds, env.num_worlds)))
+    else:
+        video_ids = tuple(protocol.video_worlds)
+        if any(not 0 <= w < env.num_worlds for w in video_ids):
+            raise ValueError(f"video_worlds {video_ids} are not all worlds of the env's {env.num_worlds}")
+    video_ids = np.asarray(video_ids, np.int32)
 
     def run(params, init_indices):
         worlds = init_indices.shape[0]
@@ -97,7 +105,7 @@ def make_rollout(env, act: Callable, protocol: Protocol, progress: Callable[[int
                 control, (states, success, success_step), jnp.arange(protocol.exec_steps))
             if progress is not None:
                 jax.debug.callback(progress, query_index)
-            return (states, success, success_step, final_frames, framed), images[:video_worlds, 0]
+            return (states, success, success_step, final_frames, framed), images[video_ids, 0]
 
         size = env.image_size
         carry = (states, jnp.zeros(worlds, bool), jnp.full(worlds, -1, jnp.int32),

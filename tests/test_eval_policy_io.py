@@ -79,6 +79,35 @@ def test_act_fn_is_the_model_on_the_normalised_batch():
     np.testing.assert_allclose(cached, got, atol=1e-6)
 
 
+def test_worlds_of_several_tasks_follow_their_own_prompt():
+    # one program over two tasks (eval.task_eval.evaluate_tasks): world w reads prompt row world_task[w], and
+    # acts as a one-task act function with that row would; the cached instruction likewise
+    config, model_config, model, params, batch = tiny("semanticvla")
+    keys = ("prompt_tokens", "prompt_mask", "text_tokens", "text_mask")
+    rows = {k: np.asarray(batch[k][:2]) for k in keys}
+    assert not np.array_equal(rows["prompt_tokens"][0], rows["prompt_tokens"][1])
+    world_task = np.asarray([1, 0, 1])
+    size = model_config.dino.image_size
+    images = jax.random.randint(jax.random.PRNGKey(5), (3, 2, size, size, 3), 0, 256).astype(jnp.uint8)
+    proprio = jax.random.uniform(jax.random.PRNGKey(6), (3, 8), minval=-0.3, maxval=0.4)
+    prompts = policy_io.Prompt(*(rows[k] for k in keys))
+    act = policy_io.make_act_fn(model, model_config, STATS, prompts, center_crop=False, world_task=world_task)
+    encode = policy_io.make_instruction_fn(model, prompts, world_task=world_task)
+    got = np.asarray(jax.jit(act)(params, images, proprio))
+    cached = np.asarray(jax.jit(act)(params, images, proprio, jax.jit(encode, static_argnums=1)(params, 3)))
+    for task in (0, 1):
+        one = policy_io.Prompt(*(rows[k][task] for k in keys))
+        alone = np.asarray(jax.jit(policy_io.make_act_fn(model, model_config, STATS, one, center_crop=False))(
+            params, images, proprio))
+        worlds = world_task == task
+        np.testing.assert_allclose(got[worlds], alone[worlds], atol=1e-5)
+        np.testing.assert_allclose(cached[worlds], alone[worlds], atol=1e-5)
+    with pytest.raises(ValueError, match="2 prompts need world_task"):
+        policy_io.make_act_fn(model, model_config, STATS, prompts, center_crop=False)
+    with pytest.raises(ValueError, match=r"prompt rows in \[0, 2\)"):
+        policy_io.make_instruction_fn(model, prompts, world_task=[0, 2])
+
+
 def test_act_fn_rejects_statistics_of_another_action_space():
     config, model_config, model, params, batch = tiny("semanticvla")
     stats = {"action": {k: v[:6] for k, v in STATS["action"].items()}, "proprio": STATS["proprio"]}

@@ -162,6 +162,23 @@ def test_tasks_shared_by_processes_on_one_device_give_the_one_process_results(ru
     assert not (out / "workers" / "1" / "spatial_00.npz").exists()  # each task ran in one process
     np.testing.assert_array_equal(iio.imread(single_eval / "spatial_00.png"), iio.imread(out / "spatial_00.png"))
     assert json.loads((out / "summary.json").read_text())["workers"] == 2
+    # one process: both tasks as the 6 worlds of one program (--programs suite, the default), each world with
+    # its own task's fixtures, goal and prompt; the physics is the per-task programs' to the bit
+    # (tests/test_sim_variants.py), the policy at batch 6 rounds as at batch 3 but for a few edge pixels
+    one = tmp_path / "one_program"
+    assert eval_main.main(["--checkpoint", str(run_dir), "--out", str(one)] + ARGS[:tasks] + ["0,1"]
+                          + ARGS[tasks + 1:]) == 0
+    merged = {row["task_id"]: row for row in map(json.loads, (one / "results.jsonl").read_text().splitlines())}
+    for task in (0, 1):
+        assert merged[task]["program"]["tasks"] == [0, 1] and merged[task]["program"]["worlds"] == 6
+        assert merged[task]["success_steps"] == rows[task]["success_steps"]
+        assert merged[task]["language"] == rows[task]["language"]
+        for picture in (f"spatial_0{task}.png", f"spatial_0{task}.gif"):
+            ours, theirs = (iio.imread(d / picture).astype(np.int32) for d in (one, out))
+            assert ours.shape == theirs.shape, picture
+            difference = np.abs(ours - theirs)
+            assert difference.mean() < 0.5 and (difference > 0).mean() < 0.05, (picture, difference.mean())
+    assert merged[0]["seconds"] == merged[1]["seconds"] == merged[0]["program"]["seconds"] / 2
 
 
 @pytest.mark.parametrize("extra,message", [

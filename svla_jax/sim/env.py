@@ -50,6 +50,7 @@ from svla_jax.sim import bddl_goal, controller, osc, split_step
 from svla_jax.sim.render import (RENDER_BLOCK_DIM, RENDER_MESH_BVH_LEAF_SIZE, check_block_dim, check_mesh_bvh,
                                  check_mesh_bvh_leaf_size)
 from svla_jax.sim.scene import Scene
+from svla_jax.sim.variants import differing_fields, static_geom_poses
 
 ACTION_DIM = 7  # LIBERO: 3 position delta, 3 axis-angle delta (both normalized to [-1, 1]), gripper
 SUBSTEP_MODES = ("split", "forward_step")
@@ -166,6 +167,8 @@ class State(NamedTuple):
     step: jnp.ndarray  # () int32 control steps since reset
     bad_action: jnp.ndarray  # () bool: a non-finite action was received (and replaced by zeros)
     stale_controller: jnp.ndarray  # () bool: next step uses robosuite's cached reset-pose arm state
+    variant: jnp.ndarray  # () int32: which of Env.variants (tasks) this world runs
+    model_fields: dict  # the world's values of the model fields its variant differs in ({} for one task)
 
 
 def _axis_angle_from_wxyz(quat: jnp.ndarray) -> jnp.ndarray:
@@ -192,9 +195,21 @@ class Env:
                  ls_iterations: int | None = None, tolerance: float | None = None, jacobian: str | None = None,
                  sleep: bool | None = None, ccd_iterations: int | None = None, render_cache: bool = True,
                  render_mesh_bvh: str | None = None, render_block_dim: int | None = RENDER_BLOCK_DIM,
-                 render_mesh_bvh_leaf_size: int | None = RENDER_MESH_BVH_LEAF_SIZE):
+                 render_mesh_bvh_leaf_size: int | None = RENDER_MESH_BVH_LEAF_SIZE, variants=None):
         release_dropped_envs()
         self.scene = scene
+        # several tasks of one suite in one program (svla_jax/sim/variants.py): scene and variants[1:] share the
+        # model but for fields that vary per world; a world's variant follows from its reset index
+        self.variants = (scene,) + tuple(v for v in (variants or ()) if v is not scene)
+        fields = differing_fields(self.variants) if len(self.variants) > 1 else {}
+        self._variant_fields = {name: jnp.asarray(value, jnp.float32) for name, value in fields.items()}
+        # mujoco_warp poses the geoms of static bodies once, in make_data, from the model it is given (its
+        # kinematics skips them), so each variant's are set at reset
+        self._variant_geom_poses = (tuple(jnp.asarray(a) for a in static_geom_poses(self.variants))
+                                    if self._variant_fields else None)
+        if self._variant_fields and render_cache:
+            # the cached background is one world's; the tasks place their static fixtures differently
+            render_cache = False
         self.render_cache = bool(render_cache)  # render.CameraRenderer's cache_static
         # render.CameraRenderer's mesh_bvh / block_dim / mesh_bvh_leaf_size: how fast rays find their surface,
         # not which one (None: mujoco_warp's)
@@ -218,14 +233,16 @@ class Env:
         self.robot = controller.indices_from_meta(self.meta, scene.mj_model)
         self.osc_params = osc.params_from_meta(self.meta["osc"])
         self.goal = self.meta["goal"]
-        self.init_states = jnp.asarray(scene.init_states, jnp.float32)  # (N, 1 + nq + nv)
+        # (V * N, 1 + nq + nv): row v * N + i is initial state i of variant v
+        self.init_states = jnp.asarray(np.concatenate([v.init_states for v in self.variants]), jnp.float32)
+        self.states_per_variant = int(scene.init_states.shape[0])
         # MJX-warp's fixed buffers: constraint rows per world (njmax) and one contact buffer for all
         # worlds (naconmax); `buffer_overflow` / `check_buffers` tell when a rollout outgrew them
         self.contacts_per_world, self.constraints_per_world = int(contacts_per_world), int(constraints_per_world)
         if min(self.contacts_per_world, self.constraints_per_world) < 1:
             raise ValueError(f"contacts_per_world and constraints_per_world must be >= 1, got "
                              f"{contacts_per_world} and {constraints_per_world}")
-        self._forward = lambda d: mjx.forward(self.mx, d)
+        self._forward = lambda mx, d: mjx.forward(mx, d)
         if substep not in SUBSTEP_MODES:
             raise ValueError(f"substep must be one of {SUBSTEP_MODES}, got {substep!r}")
         if substep == "split":
@@ -240,7 +257,16 @@ class Env:
 
     @property
     def num_init_states(self) -> int:
+        """Rows of the initial-state table: states_per_variant for each of the variants."""
         return int(self.init_states.shape[0])
+
+    def init_index(self, variant: int, index: int) -> int:
+        """The reset index of packaged initial state `index` of variant (task) `variant`."""
+        return int(variant) * self.states_per_variant + int(index)
+
+    def _model(self, model_fields: dict):
+        """The mjx.Model of a world: the shared one, or with its variant's fields (vmapped: per world)."""
+        return self.mx.replace(**model_fields) if model_fields else self.mx
 
     # ------------------------------------------------------------------ reset
 
@@ -262,10 +288,16 @@ class Env:
         data = mjx.make_data(self.mj_model, impl="warp", naconmax=self.contacts_per_world * self.num_worlds,
                              njmax=self.constraints_per_world)
         data = data.replace(time=flat[0], qpos=flat[1:1 + nq], qvel=flat[1 + nq:])
-        data = self._forward(data)
+        variant = (jnp.clip(index, 0, self.num_init_states - 1) // self.states_per_variant).astype(jnp.int32)
+        if self._variant_geom_poses is not None:
+            geom_xpos, geom_xmat = self._variant_geom_poses
+            data = data.replace(geom_xpos=geom_xpos[variant], geom_xmat=geom_xmat[variant])
+        model_fields = {name: table[variant] for name, table in self._variant_fields.items()}
+        data = self._forward(self._model(model_fields), data)
         return State(data=data, goal_ori=jnp.asarray(self.meta["osc"]["initial_goal_ori"], jnp.float32),
                      finger_action=jnp.zeros(2, jnp.float32), step=jnp.zeros((), jnp.int32),
-                     bad_action=jnp.zeros((), bool), stale_controller=jnp.ones((), bool))
+                     bad_action=jnp.zeros((), bool), stale_controller=jnp.ones((), bool), variant=variant,
+                     model_fields=model_fields)
 
     # ------------------------------------------------------------------ step
 
@@ -283,6 +315,7 @@ class Env:
         action = jnp.where(finite, action, 0.0).astype(jnp.float32)
         arm_action, grip_command = action[:6], action[6:]
         d0 = state.data
+        mx = self._model(state.model_fields)
         # robosuite's first step after set_init_state reads the controller's cache of the reset pose
         # (all but the live gravity/Coriolis term); we reproduce that, then read the live state.
         stale = state.stale_controller
@@ -293,22 +326,23 @@ class Env:
         def substep(carry, first):
             d, fingers = carry
             fingers = controller.gripper_ramp(fingers, grip_command, self.robot.gripper_speed)
-            live = controller.arm_state(self.mx, d, self.robot)
+            live = controller.arm_state(mx, d, self.robot)
             cached = live._replace(**self._reset_arm)
             arm = jax.tree.map(lambda c, x: jnp.where(stale & first, c, x), cached, live)
             ctrl = controller.actuator_command(arm, self.robot, self.osc_params, goal_pos, goal_ori,
                                                fingers, self.mj_model.nu)
             d = d.replace(ctrl=ctrl)
             if self.substep_mode == "split":  # d holds step1 at the current state (reset: forward)
-                d = split_step.step1(self.mx, split_step.step2(self.mx, d))
+                d = split_step.step1(mx, split_step.step2(mx, d))
             else:
-                d = self._forward(mjx.step(self.mx, d))
+                d = self._forward(mx, mjx.step(mx, d))
             return (d, fingers), None
 
         firsts = jnp.arange(self.substeps) == 0
         (data, fingers), _ = jax.lax.scan(substep, (d0, state.finger_action), firsts)
         return State(data=data, goal_ori=goal_ori, finger_action=fingers, step=state.step + 1,
-                     bad_action=state.bad_action | ~finite, stale_controller=jnp.zeros((), bool))
+                     bad_action=state.bad_action | ~finite, stale_controller=jnp.zeros((), bool),
+                     variant=state.variant, model_fields=state.model_fields)
 
     # ------------------------------------------------------------------ read-outs
 
@@ -354,11 +388,18 @@ class Env:
         return self.renderer(pending=state).render(state.data)
 
     def success(self, state: State) -> jnp.ndarray:
-        """(batch...) bool: the task's BDDL goal holds. Call on the whole batch, outside vmap."""
-        return bddl_goal.goal_satisfied(self.goal, state.data, self.mj_model.ngeom)
+        """(batch...) bool: the world's task's BDDL goal holds. Call on the whole batch, outside vmap."""
+        if len(self.variants) == 1:
+            return bddl_goal.goal_satisfied(self.goal, state.data, self.mj_model.ngeom)
+        each = jnp.stack([bddl_goal.goal_satisfied(v.meta["goal"], state.data, self.mj_model.ngeom)
+                          for v in self.variants], -1)  # (batch..., V): every task's goal, every world
+        return jnp.take_along_axis(each, state.variant[..., None], -1)[..., 0]
 
     def goal_clauses(self, state: State) -> jnp.ndarray:
         """(batch..., n_clauses) bool: each conjunct of the goal. Outside vmap, like `success`."""
+        if len(self.variants) > 1:
+            raise ValueError("goal_clauses is per task: an Env over several variants has one goal per world; "
+                             "use success(), or an Env of one task")
         return bddl_goal.clause_values(self.goal, state.data, self.mj_model.ngeom)
 
     def buffer_overflow(self, state: State) -> jnp.ndarray:
