@@ -1,11 +1,14 @@
 """Data pipeline throughput: samples/s of full batches (two 224 px views, augmentation, batch 32).
 
     python -m bench.data [--batches 40] [--batch-size 32] [--image-size 224] [--num-workers 0] [--no-augment]
+                         [--augment-on auto|host|device]
 
 Writes a synthetic LIBERO-like dataset (256 px JPEG frames of LIBERO's size, ~15 KB) with
 svla_jax.data.write into a temporary directory, builds the DataPipeline on it, runs a few warm-up
 batches, then times `--batches` batches from `pipeline.iterator()` (decode, crop, resize, colour jitter,
-normalised action chunks, tokens) and prints one JSON object. samples_per_cpu_s (samples per second
+normalised action chunks, tokens) and prints one JSON object. With `--augment-on device` the threads only
+decode and each batch is then put on the default device and augmented there (svla_jax.data.device_augment,
+as train.main does), timed to the augmented images. samples_per_cpu_s (samples per second
 of CPU time of all threads) does not depend on what else runs on the machine; cpu_utilisation is how
 many cores the pipeline kept busy.
 """
@@ -31,6 +34,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--image-size", type=int, default=224)
     parser.add_argument("--num-workers", type=int, default=0, help="0: one per CPU core")
     parser.add_argument("--no-augment", action="store_true")
+    parser.add_argument("--augment-on", choices=("auto", "host", "device"), default="auto",
+                        help="data.augment_on: OpenCV in the pipeline's threads, JAX on the default device, or "
+                             "auto (device on a GPU / TPU, host on a CPU: train.main's default)")
     parser.add_argument("--opencv-threads", type=int, default=1,
                         help="data.opencv_threads: cv2.setNumThreads (OpenCV's own pool, beside the pipeline's "
                              "--num-workers threads; 0: OpenCV's default, one per core)")
@@ -53,6 +59,7 @@ def main(argv: list[str] | None = None) -> int:
             image_size=args.image_size,
             batch_size=args.batch_size,
             augment=not args.no_augment,
+            augment_on=args.augment_on,
             num_workers=args.num_workers,
             opencv_threads=args.opencv_threads or None,
             stats_cache_dir=os.path.join(root, "stats_cache"),
@@ -64,11 +71,21 @@ def main(argv: list[str] | None = None) -> int:
         jpeg_bytes = float(np.mean([len(b) for b in table.images]))
 
         iterator = pipeline.iterator(start_step=0)
+        if pipeline.on_device:
+            import jax  # noqa: PLC0415
+
+            from svla_jax.data.device_augment import augment_batch  # noqa: PLC0415
+
+            def produce():
+                batch = augment_batch(jax.device_put(next(iterator)), args.image_size)
+                return jax.block_until_ready(batch)
+        else:
+            produce = lambda: next(iterator)  # noqa: E731
         for _ in range(args.warmup):
-            next(iterator)
+            produce()
         started, cpu_started = time.perf_counter(), time.process_time()
         for _ in range(args.batches):
-            batch = next(iterator)
+            batch = produce()
         seconds = time.perf_counter() - started
         cpu_seconds = time.process_time() - cpu_started
         pipeline.close()
@@ -86,6 +103,7 @@ def main(argv: list[str] | None = None) -> int:
         "stored_image_size": args.stored_size,
         "mean_encoded_image_bytes": round(jpeg_bytes),
         "augment": not args.no_augment,
+        "augment_on": "device" if pipeline.on_device else "host",
         "num_workers": pipeline.num_workers,
         "opencv_threads": __import__("cv2").getNumThreads(),
         "cpu_count": os.cpu_count(),

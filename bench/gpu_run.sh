@@ -357,11 +357,11 @@ case "$part" in
     for stage in ${LEARN_STAGES:-demos train eval export}; do
       start=$SECONDS
       case "$stage" in
-        probe)  # the data pipeline alone at the small config's shapes (256 px JPEGs to 128 px, batch 128), with
-          # OpenCV's own thread pool as it is and off: does the pipeline keep the train step fed?
-          for threads in 0 1; do  # 0: OpenCV's own pool at its default size (one thread per core)
+        probe)  # the data pipeline alone at the small config's shapes (256 px JPEGs to 128 px, batch 128), augmenting
+          # in the host's threads (OpenCV) and on the GPU (svla_jax.data.device_augment): does it keep the step fed?
+          for where in host device; do
             timeout 300 python -m bench.data --stored-size 256 --image-size 128 --batch-size 128 --batches 40 \
-              --episodes 32 --opencv-threads "$threads" >> "$OUT/data_probe.jsonl" 2> "$OUT/data_probe.log"
+              --episodes 32 --augment-on "$where" >> "$OUT/data_probe.jsonl" 2> "$OUT/data_probe.log"
           done
           code=$?; cat "$OUT/data_probe.jsonl" ;;
         demos)  # DEMO_EPISODES per task (50), DEMO_IMAGE_SIZE (256, the protocol's), DEMO_WORKERS processes (5)
@@ -371,11 +371,12 @@ case "$part" in
           code=$?; cp "$data/demos_$suite.json" "$OUT/" 2>/dev/null ;;
         train)  # TRAIN_TIMEOUT seconds at most; SIGTERM saves the step in flight, and the next call resumes it.
           # TRAIN_SECONDS: size the run (num_steps = decay_steps) to what fits that long: the data pipeline's
-          # pace measured first (30 batches at the small config's shapes), capped at TRAIN_MAX_STEPS_PER_S
+          # pace measured first (30 batches at the small config's shapes, augmented where train.main will: on
+          # the GPU), capped at TRAIN_MAX_STEPS_PER_S
           sized=""
           if [ -n "${TRAIN_SECONDS:-}" ] && [ ! -d "$run/checkpoints" ]; then
             rate=$(timeout 120 python -m bench.data --stored-size 256 --image-size 128 --batch-size 128 --batches 30 \
-              --episodes 32 --opencv-threads 1 2>> "$OUT/data_probe.log" | tee -a "$OUT/data_probe.jsonl" \
+              --episodes 32 2>> "$OUT/data_probe.log" | tee -a "$OUT/data_probe.jsonl" \
               | python3 -c "import json,sys; print(json.loads(sys.stdin.read().splitlines()[-1])['samples_per_s'])")
             steps=$(python3 -c "print(int(min(${rate:-600} / 128, ${TRAIN_MAX_STEPS_PER_S:-30}) * $TRAIN_SECONDS * 0.85) // 50 * 50)")
             sized="--config.train.num_steps=$steps --config.train.decay_steps=$steps"

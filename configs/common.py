@@ -75,7 +75,7 @@ def semanticvla() -> ml_collections.ConfigDict:
     config.init_from = None  # a directory made by `python -m svla_jax.port`
     # Data-specific DataConfig fields (svla_jax/data/config.py); sizes and seed derive from model / train.
     config.data = ml_collections.ConfigDict(dict(
-        data_dir="", datasets="libero_4_task_suites", weights=None, augment=True,
+        data_dir="", datasets="libero_4_task_suites", weights=None, augment=True, augment_on="auto",
         llm_tokenizer_dir=None, text_tokenizer_dir=None, llm_pad_id=None, text_pad_id=None,
         stats_cache_dir=None, num_workers=0, opencv_threads=1, prefetch=2,
     ))

@@ -310,3 +310,15 @@ def sharding_mesh():
     from svla_jax import sharding
 
     return sharding.make_mesh({"data": 1, "fsdp": 1})
+
+
+def test_augmentation_on_the_device_trains_as_on_the_host(data_dir, tmp_path):
+    # data.augment_on = "device": the pipeline only decodes, the loop augments each placed batch in JAX; the
+    # images differ from OpenCV's by a level here and there (tests/test_data_device_augment.py), the losses barely
+    losses = {}
+    for where in ("host", "device"):
+        config = _config(data_dir, tmp_path / "cache", **{"train.num_steps": 3, "checkpoint.every_steps": 1000,
+                                                          "data.augment_on": where})
+        losses[where] = loop.train(config, tmp_path / where, progress=False, report=lambda m: None).losses
+    assert len(losses["device"]) == 3
+    np.testing.assert_allclose(losses["device"], losses["host"], rtol=2e-3)

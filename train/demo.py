@@ -39,7 +39,7 @@ def parse(argv):
     p.add_argument("--image-size", type=int, default=64, help="render size of the demonstrations and of the tiny "
                                                              "policy's evaluation (the tiny model takes 56 px)")
     p.add_argument("--shipped", default=str(SHIPPED), help="the shipped checkpoint to evaluate ('' to skip)")
-    p.add_argument("--shipped-task", default="2", help="LIBERO-Spatial task of the shipped policy's evaluation")
+    p.add_argument("--shipped-task", default="0", help="LIBERO-Spatial task of the shipped policy's evaluation")
     p.add_argument("--shipped-trials", type=int, default=2)
     p.add_argument("--shipped-max-steps", type=int, help="control steps per trial (default: the protocol's 220)")
     p.add_argument("--shipped-image-size", type=int, default=256, help="render size (protocol: 256)")

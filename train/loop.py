@@ -229,7 +229,15 @@ def train(config, workdir: str | pathlib.Path, *, batches: Callable[[int], Itera
     rng = jax.random.PRNGKey(int(config.train.seed) + 1)
     logger = MetricsLogger(workdir, start, num_steps, int(config.train.global_batch_size),
                            int(_cfg(config.train, "log_every", 1)), progress=progress)
+    from svla_jax.data.device_augment import augment_batch, needs_device_augmentation
     from svla_jax.data.placement import place_on_mesh
+
+    image_size = int(setup.model_config.dino.image_size)
+
+    def placed(host_batch):
+        batch = place_on_mesh(host_batch, setup.mesh)
+        # data.augment_on = "device": the pipeline decoded, the accelerator crops, resizes and jitters
+        return augment_batch(batch, image_size) if needs_device_augmentation(batch) else batch
 
     losses = []
 
@@ -269,7 +277,7 @@ def train(config, workdir: str | pathlib.Path, *, batches: Callable[[int], Itera
         with stop_request:
             for step in range(start, num_steps):
                 waited = time.perf_counter()
-                batch = place_on_mesh(next(iterator), setup.mesh)
+                batch = placed(next(iterator))
                 logger.add_input_wait(time.perf_counter() - waited)
                 if step == start:
                     distributed.compile_together(setup.step, state, batch, rng, name=f"svla_train_step_{start}")

@@ -13,6 +13,11 @@ Fields (defaults are SPEC's full-size LIBERO setting):
   text_len           M, fixed length of 'text_tokens' (SigLIP text tower input)
   batch_size         GLOBAL batch; each of the n processes produces batch_size / n samples
   augment            training augmentation on / off (off: plain resize; use off for evaluation data)
+  augment_on         where the augmentation (and the resize) runs: "host" (the pipeline's threads, in OpenCV),
+                     "device" (the pipeline only decodes; svla_jax.data.device_augment runs the same draws on
+                     the accelerator, which train.main applies to each placed batch), or "auto" (the default:
+                     device where JAX's default backend is a GPU or TPU, host on a CPU, where the matrices of
+                     the device path cost more than OpenCV)
   seed               base of all randomness: batch of step s on process p is a function of (seed, s, p)
   llm_tokenizer_dir  local directory of the LLM tokenizer; None: embedded word-level tokenizer
   text_tokenizer_dir local directory of the SigLIP tokenizer; None: embedded word-level tokenizer
@@ -48,6 +53,7 @@ class DataConfig:
     text_len: int = 64
     batch_size: int = 128
     augment: bool = True
+    augment_on: str = "auto"
     seed: int = 0
     llm_tokenizer_dir: str | None = None
     text_tokenizer_dir: str | None = None
@@ -75,6 +81,8 @@ class DataConfig:
         if self.opencv_threads is not None and (isinstance(self.opencv_threads, bool)
                                                 or not isinstance(self.opencv_threads, int) or self.opencv_threads < 0):
             raise DataConfigError(f"data.opencv_threads must be None or an integer >= 0, got {self.opencv_threads!r}")
+        if self.augment_on not in ("auto", "host", "device"):
+            raise DataConfigError(f"data.augment_on must be 'auto', 'host' or 'device', got {self.augment_on!r}")
         if not isinstance(self.augment, bool):
             raise DataConfigError(f"data.augment must be True or False, got {self.augment!r}")
 

@@ -10,6 +10,8 @@ Batch layout (B = batch_size / process_count on each process, V = 2 views [image
 S = image_size, K = chunk_size, P = prompt_len, M = text_len):
 
     images        uint8   [B, V, S, S, 3]  decoded, resized (train: SPEC's augmentation)
+                                           (augment_on = "device": at the stored size, with augment_crop and
+                                           augment_color [B, V, 4], for svla_jax.data.device_augment)
     proprio       float32 [B, 8]           observation/state, bounds_q99-normalised (all 8 dims)
     prompt_tokens int32   [B, P]           LLM ids of OpenVLA's prompt, no BOS / EOS, right-padded
     prompt_mask   bool    [B, P]
@@ -173,6 +175,11 @@ class DataPipeline:
             config.weights, [self.statistics[n]["num_transitions"] for n in self.dataset_names], self.dataset_names
         )
         self._prepare_arrays()
+        self.on_device = config.augment and (config.augment_on == "device" or (
+            config.augment_on == "auto" and __import__("jax").default_backend() != "cpu"))
+        # device augmentation takes every image at one size: the first stored image's (others are resized to it)
+        self.stored_size = (image_transforms.decode_image(self._images[0][0]).shape[0]
+                            if self.on_device and len(self._images[0]) else None)
         self.num_workers = config.num_workers or os.cpu_count() or 1
         self._pool: concurrent.futures.ThreadPoolExecutor | None = None
         self._pool_lock = threading.Lock()
@@ -266,7 +273,7 @@ class DataPipeline:
         plan, params = self._draw(step)
         rows = self._offsets[plan.dataset] + plan.row
         instruction = self._instruction_rows[rows]
-        size = config.image_size
+        size = self.stored_size if self.on_device else config.image_size
         arrays = {
             "images": np.empty((len(rows), len(VIEWS), size, size, 3), np.uint8),
             "proprio": self._proprio[rows],
@@ -276,6 +283,11 @@ class DataPipeline:
             "text_mask": self._text_mask[instruction],
             "actions": self._actions[chunk_rows(rows, self._last_rows[rows], config.chunk_size)],
         }
+        if self.on_device:  # the draws travel with the batch; the images are only decoded here
+            shape = (len(rows), len(VIEWS), 4)
+            arrays["augment_crop"] = params.crop.reshape(shape)
+            arrays["augment_color"] = np.stack([params.brightness, params.contrast, params.saturation, params.hue],
+                                               axis=-1).reshape(shape)
         encoded = [column[rows] for column in self._images]
         executor = self._executor()
         tasks = min(len(rows), self.num_workers * 4)
@@ -295,7 +307,10 @@ class DataPipeline:
                 except ImageDecodeError as error:
                     where = self.describe_sample(int(plan.dataset[i]), int(plan.row[i]))
                     raise ImageDecodeError(f"{where}, observation/{view}: {error}") from None
-                if params is None:
+                if self.on_device:
+                    out[i, v] = (image if image.shape[:2] == (self.stored_size,) * 2
+                                 else image_transforms.resize_image(image, self.stored_size))
+                elif params is None:
                     out[i, v] = image_transforms.resize_image(image, size)
                 else:
                     out[i, v] = image_transforms.augment_image(image, params, i * len(VIEWS) + v, size)

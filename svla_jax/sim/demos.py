@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import pathlib
 import sys
 import time
@@ -217,7 +218,10 @@ def generate(suite: str, task_ids, episodes_per_task: int, out, image_size: int 
         raise ValueError(f"{out} holds parts of {suite} demonstrations made with {settings_path.read_text()}, not "
                          f"{json.dumps(settings)}: use another --out, or delete {out / PARTS_DIR} to start again")
     settings_path.parent.mkdir(parents=True, exist_ok=True)
-    settings_path.write_text(json.dumps(settings))
+    if not settings_path.is_file():  # written whole, then renamed: worker processes read it meanwhile
+        temporary = settings_path.with_suffix(f".{os.getpid()}.tmp")
+        temporary.write_text(json.dumps(settings))
+        os.replace(temporary, settings_path)
     todo = []
     for task_id in task_ids:
         row_path = _row_path(out, suite, task_id)
