@@ -39,7 +39,7 @@ def test_demo_trains_evaluates_and_resumes(tmp_path):
     summary = json.loads((run / "eval" / "summary.json").read_text())
     assert summary["trials"] == 1 and summary["successes"] == int(rates[0][1])
     shipped = json.loads((tmp_path / "shipped_eval" / "summary.json").read_text())
-    assert shipped["trials"] == 1 and "shipped small policy" in first and "task 0" in first
+    assert shipped["trials"] == 1 and re.search(r"shipped small policy \S+ on LIBERO-Spatial task 0 ", first), first
 
     # rerun: the dataset is kept, training has nothing left to do, the finished tasks are not rolled out again
     second = _demo(tmp_path).stdout
