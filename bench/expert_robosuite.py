@@ -12,6 +12,8 @@ control step after the objects settle).
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import json
 import sys
 import time
@@ -64,8 +66,12 @@ def main(argv=None) -> int:
         data = env.env.sim.data._data
         successes = 0
         try:
+            first_init = _indices(args.init_states)[0]
             for init in _indices(args.init_states):
                 t0 = time.perf_counter()
+                if init != first_init:  # robosuite ends an episode at its horizon: reset first, as LIBERO's eval does
+                    with contextlib.redirect_stdout(io.StringIO()):
+                        env.reset()
                 set_reference_state(env, scene.init_states[init])
                 for _ in range(10):
                     env.step(np.array([0, 0, 0, 0, 0, 0, -1.0]))

@@ -63,12 +63,12 @@ cpu_flags.apply()  # MJX on the CPU (a CPU-only flag, so harmless on a GPU), bef
 
 
 def settle(env, states, steps: int):
-    """`steps` control steps of LIBERO's no-op (eval/rollout.py's WAIT_ACTION, gripper open) from `states`
+    """`steps` control steps of LIBERO's no-op (svla_jax/evaluation/rollout.py's WAIT_ACTION, gripper open) from `states`
     (a batch of env.State): what eval.main runs before the policy acts, so that the objects come to rest."""
     import jax
     import jax.numpy as jnp
 
-    from eval.rollout import WAIT_ACTION
+    from svla_jax.evaluation.rollout import WAIT_ACTION
 
     if steps < 0:
         raise ValueError(f"settle steps must be >= 0, got {steps}")

@@ -79,6 +79,9 @@ def semanticvla() -> ml_collections.ConfigDict:
         llm_tokenizer_dir=None, text_tokenizer_dir=None, llm_pad_id=None, text_pad_id=None,
         stats_cache_dir=None, num_workers=0, opencv_threads=1, prefetch=2,
     ))
+    # Evaluation during training (train/evaluation.py): every_steps > 0 rolls the current parameters out in MJX
+    config.eval = ml_collections.ConfigDict(dict(every_steps=0, suite="spatial", tasks="all", trials=10,
+                                                 max_steps=None, image_size=256, solver="default", sim_cache=None))
     # svla_jax/sharding.py: mesh axes ('data', 'fsdp'); -1 takes the remaining devices.
     config.mesh = ml_collections.ConfigDict(dict(data=-1, fsdp=1, min_fsdp_size=2**18, rules=[]))
     config.checkpoint = ml_collections.ConfigDict(dict(

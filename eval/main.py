@@ -7,7 +7,7 @@
 
 Each task runs its trials as parallel MJX worlds (trial i starts from LIBERO's packaged initial state i),
 with physics, rendering, the policy and the BDDL success checks in one jitted program
-(eval/rollout.py). The protocol is SPEC section 4's: 10 wait steps, the suite's step limit, the whole
+(svla_jax/evaluation/rollout.py). The protocol is SPEC section 4's: 10 wait steps, the suite's step limit, the whole
 action chunk executed open loop, 256 px images flipped 180 degrees. Results go to --out as each task
 finishes (results.jsonl; a rerun with the same --out and settings resumes after the last finished task; other
 settings, such as a workdir whose latest checkpoint has moved on, are an error), then
@@ -119,7 +119,7 @@ class _QueryBar:
 
 
 def _options(args):
-    from eval.task_eval import EvalOptions
+    from svla_jax.evaluation.tasks import EvalOptions
 
     return EvalOptions(max_steps=args.max_steps, wait_steps=args.wait_steps, exec_steps=args.exec_steps,
                        image_size=args.image_size, center_crop=args.center_crop, unnorm_key=args.unnorm_key,
@@ -171,7 +171,7 @@ def _worker_slice(spec: str, trials: int) -> range:
 
 def _program_groups(suite: str, tasks: list[int], args) -> list[tuple[str, list[int]]]:
     """(suite, tasks) of each compiled program this process runs, in plan order."""
-    from eval.task_eval import program_groups
+    from svla_jax.evaluation.tasks import program_groups
 
     groups = program_groups(suite, tasks, args.sim_cache) if args.programs == "suite" else [[t] for t in tasks]
     return [(suite, group) for group in groups]
@@ -262,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
         todo = []
     if todo:
         from eval.policy_loading import PolicyLoadError, load_policy
-        from eval.task_eval import evaluate_tasks
+        from svla_jax.evaluation.tasks import evaluate_tasks
         from svla_jax.config_loader import ConfigError
 
         trial_ids = _worker_slice(args.worker, args.trials) if args.worker else range(args.trials)

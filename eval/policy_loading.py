@@ -28,25 +28,8 @@ import numpy as np
 from svla_jax.config_loader import apply_override, load_config
 from svla_jax.data.statistics import STATISTICS_FILE, load_statistics
 from svla_jax.data.tokenization import Tokenizers, load_tokenizers, resolve_pad_id
+from svla_jax.evaluation.policy import LoadedPolicy, PolicyLoadError, statistics_for  # noqa: F401  (re-exported)
 from svla_jax.models.policy import SemanticVLA, SemanticVLAConfig
-
-
-class PolicyLoadError(ValueError):
-    pass
-
-
-@dataclasses.dataclass
-class LoadedPolicy:
-    config: ml_collections.ConfigDict
-    model_config: SemanticVLAConfig
-    model: SemanticVLA
-    params: dict  # jax arrays on the default device
-    statistics: dict  # {dataset name: OpenVLA-format entry}
-    tokenizers: Tokenizers
-    llm_pad_id: int
-    text_pad_id: int
-    source: str  # what was loaded, for the report
-    step: int | None  # the training step, for a training checkpoint
 
 
 def _steps(root: pathlib.Path) -> list[int]:
@@ -183,20 +166,3 @@ def _ported_params(path: pathlib.Path, cfg) -> dict:
     lora_scale = model_config.lora.scale if model_config.lora.enabled else None
     merged = merge_into(fresh, ported, lora_scale=lora_scale, meta=meta)
     return jax.tree.map(lambda new, old: jnp.asarray(np.asarray(new), old.dtype), merged, fresh)
-
-
-def statistics_for(policy: LoadedPolicy, unnorm_key: str | None, suite: str) -> tuple[str, Mapping]:
-    """(dataset name, entry) used to (un)normalise: `unnorm_key`, else the suite's own dataset
-    (libero_<suite>_no_noops), else the only one; an error lists the choices otherwise."""
-    names = sorted(policy.statistics)
-    if unnorm_key:
-        if unnorm_key not in policy.statistics:
-            raise PolicyLoadError(f"--unnorm-key {unnorm_key!r} is not in the checkpoint's statistics; "
-                                  f"choose one of {names}")
-        return unnorm_key, policy.statistics[unnorm_key]
-    own = f"libero_{suite}_no_noops"
-    if own in policy.statistics:
-        return own, policy.statistics[own]
-    if len(names) == 1:
-        return names[0], policy.statistics[names[0]]
-    raise PolicyLoadError(f"the checkpoint has statistics of {names} and none is {own!r}; pick one with --unnorm-key")

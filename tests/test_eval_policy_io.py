@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from eval import policy_io
-from eval.rollout import Protocol, make_rollout
+from svla_jax.evaluation import policy_io
+from svla_jax.evaluation.rollout import Protocol, make_rollout
 from svla_jax.data import gripper, image_transforms, normalization
 
 from model_helpers import tiny
@@ -80,7 +80,7 @@ def test_act_fn_is_the_model_on_the_normalised_batch():
 
 
 def test_worlds_of_several_tasks_follow_their_own_prompt():
-    # one program over two tasks (eval.task_eval.evaluate_tasks): world w reads prompt row world_task[w], and
+    # one program over two tasks (svla_jax.evaluation.tasks.evaluate_tasks): world w reads prompt row world_task[w], and
     # acts as a one-task act function with that row would; the cached instruction likewise
     config, model_config, model, params, batch = tiny("semanticvla")
     keys = ("prompt_tokens", "prompt_mask", "text_tokens", "text_mask")

@@ -239,7 +239,13 @@ def train(config, workdir: str | pathlib.Path, *, batches: Callable[[int], Itera
         # data.augment_on = "device": the pipeline decoded, the accelerator crops, resizes and jitters
         return augment_batch(batch, image_size) if needs_device_augmentation(batch) else batch
 
+    from train.evaluation import make_evaluator, on_one_device
+
+    evaluator = make_evaluator(config, setup.model, setup.model_config, pipeline, workdir, report)
     losses = []
+
+    def eval_due(done: int) -> bool:
+        return evaluator is not None and evaluator.schedule.due(done, num_steps)
 
     def checkpoint_due(done: int) -> bool:
         return done % every == 0 or done == num_steps
@@ -291,9 +297,14 @@ def train(config, workdir: str | pathlib.Path, *, batches: Callable[[int], Itera
                     report(f"{stop_signal}: stopped after step {step + 1}, saved as checkpoint "
                            f"{step + 1} in {checkpoints.directory}; rerun the same command to resume")
                     break
-                if callbacks or checkpoint_due(step + 1):
+                if callbacks or checkpoint_due(step + 1) or eval_due(step + 1):
                     if finish(step, metrics, state):
                         break
+                    if eval_due(step + 1):  # before the next step donates this state
+                        record = evaluator(on_one_device(merge_params(state.trainable, state.frozen)), step)
+                        logger.log_eval(record)
+                        report(f"step {step + 1}: success {100 * record['success_rate']:.1f}% "
+                               f"({record['eval_seconds']:.0f} s of evaluation)")
                 else:
                     pending = (step, metrics)
     finally:

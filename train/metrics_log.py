@@ -4,7 +4,9 @@ metrics.jsonl: one JSON object per logged step: {"step": s, "loss", "learning_ra
 "samples_per_s", "input_wait", "time"} where `step` is the index of the batch the loss was computed on (0-based,
 before update s) and `input_wait` the fraction of the wall time since the previous line that the loop spent
 waiting for batches (near 1: the data pipeline, not the device, sets the pace). Resuming from step r drops the lines with step >= r first, so the file keeps one
-continuous curve. TensorBoard scalars go to <workdir>/tensorboard (purged from step r on resume).
+continuous curve. Evaluations during training (train/evaluation.py) add lines {"step", "success_rate",
+"success/<suite>_<task>", "eval_seconds", "time"} without a loss. TensorBoard scalars go to
+<workdir>/tensorboard (purged from step r on resume).
 Only process 0 writes.
 """
 from __future__ import annotations
@@ -76,6 +78,17 @@ class MetricsLogger:
                                   samples_s=f"{rate:.1f}", refresh=False)
             self._bar.update(1)
 
+    def log_eval(self, record: dict) -> None:
+        """An evaluation's line (train/evaluation.py): metrics.jsonl and TensorBoard's eval/ scalars."""
+        if not self.active:
+            return
+        record = {**record, "time": round(time.time(), 3)}
+        self._file.write(json.dumps(record) + "\n")
+        self._file.flush()
+        for key, value in record.items():
+            if key not in ("step", "time"):
+                self._writer.add_scalar(f"eval/{key}", value, record["step"])
+
     def close(self) -> pathlib.Path | None:
         """Flushes everything and draws training_curve.png from metrics.jsonl; returns its path."""
         if not self.active:
@@ -97,19 +110,32 @@ def plot_curve(metrics_path: str | pathlib.Path, out: str | pathlib.Path) -> pat
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    records = [r for r in read_metrics(metrics_path) if math.isfinite(r["loss"])]
+    rows = read_metrics(metrics_path)
+    records = [r for r in rows if "loss" in r and math.isfinite(r["loss"])]
+    evals = [r for r in rows if "success_rate" in r]
     if not records:
         return None
     steps = [r["step"] for r in records]
-    fig, (ax_loss, ax_lr) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    fig, axes = plt.subplots(3 if evals else 2, 1, figsize=(7, 8.5 if evals else 6), sharex=True)
+    ax_loss, ax_lr = axes[0], axes[1]
     ax_loss.plot(steps, [r["loss"] for r in records])
     ax_loss.set_ylabel("L1 loss")
     ax_loss.set_yscale("log")
     ax_loss.grid(alpha=0.3)
     ax_lr.plot(steps, [r["learning_rate"] for r in records], color="tab:orange")
     ax_lr.set_ylabel("learning rate")
-    ax_lr.set_xlabel("step")
     ax_lr.grid(alpha=0.3)
+    if evals:  # the evaluations during training: mean and per-task success against the step
+        ax_success = axes[2]
+        eval_steps = [r["step"] for r in evals]
+        for key in sorted({k for r in evals for k in r if k.startswith("success/")}):
+            ax_success.plot(eval_steps, [100 * r.get(key, math.nan) for r in evals], lw=0.8, alpha=0.5)
+        ax_success.plot(eval_steps, [100 * r["success_rate"] for r in evals], "o-", color="black", label="mean")
+        ax_success.set_ylabel("success (%)")
+        ax_success.set_ylim(-3, 103)
+        ax_success.legend(loc="upper left", frameon=False)
+        ax_success.grid(alpha=0.3)
+    axes[-1].set_xlabel("step")
     fig.tight_layout()
     fig.savefig(out, dpi=100)
     plt.close(fig)

@@ -94,7 +94,7 @@ def rollout_task(env, plan, keys, init_indices, max_steps: int, wait_steps: int 
     import jax
     import jax.numpy as jnp
 
-    from eval.rollout import WAIT_ACTION
+    from svla_jax.evaluation.rollout import WAIT_ACTION
     from svla_jax.sim import expert
 
     worlds = env.num_worlds

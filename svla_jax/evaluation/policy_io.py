@@ -152,7 +152,7 @@ def make_act_fn(model, model_config, statistics: Mapping, prompt: Prompt, *, cen
 def make_instruction_fn(model, prompt: Prompt, world_task=None) -> Callable:
     """(params, worlds) -> the policy's `encode_instruction` output for that many worlds: the text tower
     and FiLM layers run once per distinct prompt (one per task), and each world gets its task's rows. The
-    rollout calls it before its first query (eval.rollout's `prepare`)."""
+    rollout calls it before its first query (svla_jax.evaluation.rollout's `prepare`)."""
     prompt_rows, world_task = _world_rows(prompt, world_task)
 
     def encode(params, worlds: int) -> dict:
