@@ -14,8 +14,11 @@
 #   bash bench/gpu_run.sh learn   # issue 45: expert demonstrations in MJX -> train.main (small config) -> eval.main
 #                                 # on the whole suite -> an export of the checkpoint, each stage resumable
 #                                 # (LEARN_STAGES="demos train eval export", and "probe": the data pipeline
-#                                 # alone; a later call continues where the
-#                                 # last stopped while the machine is warm)
+#                                 # alone; a later call continues where the last stopped while the machine is
+#                                 # warm). Measured on an H200 (2026-12-25): DEMO_EPISODES=60 DEMO_WORKERS=10
+#                                 # (about 400 s), TRAIN_SECONDS=250 (sizes num_steps from a data probe),
+#                                 # EVAL_WORKERS=1 (the suite as one program: 166.5 s); TRAIN_ARGS can add
+#                                 # --config.eval.every_steps=N --config.eval.sim_cache=/root/simcache
 #   bash bench/gpu_run.sh eval    # closed-loop `python -m eval.main` on the bundle's scene (LIBERO-Spatial task 0),
 #                                 # 50 trials at the protocol's 256 px and step limit, per solver preset; the
 #                                 # checkpoint travels in carry (EVAL_CHECKPOINT, default runs/demo/run: `make demo`)
