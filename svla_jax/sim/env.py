@@ -23,6 +23,12 @@ sleeping, off in LIBERO's scenes), `ccd_iterations` (GJK / EPA's cap in convex c
 copy of the MjModel before `mjx.put_model`; the values in use are in `env.solver`. docs/SIM.md has the
 fidelity sweep behind the preset, and sleep's.
 
+Several tasks in one program: `Env(scene, variants=[scene_b, ...])` runs worlds of every listed task of a
+suite; reset index v * N + i (`init_index(v, i)`) is task v's packaged initial state i. The tasks must share
+the model but for per-world fields (svla_jax/sim/variants.py: LIBERO-Spatial's fixture poses); each world
+carries its task's values in its State, the static geoms' poses are set at reset (MJX-warp computes them in
+make_data only), `success` judges each world by its own task's goal, and the render cache is off.
+
 Images: `render(states)` through render.CameraRenderer, whose static background cache for
 world-fixed cameras (`render_cache=True`, the default) gives the same images as a full trace, faster.
 
