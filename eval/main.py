@@ -7,10 +7,12 @@
 
 Each task runs its trials as parallel MJX worlds (trial i starts from LIBERO's packaged initial state i),
 with physics, rendering, the policy and the BDDL success checks in one jitted program
-(svla_jax/evaluation/rollout.py). The protocol is SPEC section 4's: 10 wait steps, the suite's step limit, the whole
-action chunk executed open loop, 256 px images flipped 180 degrees. Results go to --out as each task
-finishes (results.jsonl; a rerun with the same --out and settings resumes after the last finished task; other
-settings, such as a workdir whose latest checkpoint has moved on, are an error), then
+(svla_jax/evaluation/rollout.py); with --programs suite (the default) a process's tasks of one suite share one
+program where their scenes allow it (LIBERO-Spatial, LIBERO-Goal). The protocol is SPEC section 4's: 10 wait
+steps, the suite's step limit, the whole action chunk executed open loop, 256 px images flipped 180 degrees.
+Results go to --out as each program finishes (results.jsonl, a line per task; a rerun with the same --out and
+settings resumes after the last finished program's tasks; other settings, such as a workdir whose latest
+checkpoint has moved on, are an error), then
 summary.json, success_rates.png and per-task frame grids / GIFs (eval/report.py).
 Exit status: 0 done, 2 bad arguments or checkpoint.
 """
@@ -137,7 +139,7 @@ def _run_settings(args, overrides: list[str]) -> dict:
             "config_overrides": sorted(overrides), "weights": args.weights, "trials": args.trials,
             "max_steps": args.max_steps, "wait_steps": args.wait_steps, "exec_steps": args.exec_steps,
             "image_size": args.image_size, "center_crop": args.center_crop, "unnorm_key": args.unnorm_key,
-            "solver": args.solver, "sleep": args.sleep, "contacts_per_world": args.contacts_per_world,
+            "solver": args.solver, "sleep": args.sleep, "programs": args.programs, "contacts_per_world": args.contacts_per_world,
             "constraints_per_world": args.constraints_per_world}
 
 

@@ -146,8 +146,7 @@ def test_dropped_envs_are_freed_before_the_next_env_or_renderer_is_built():
     first.render(first.reset(0))
     first_renderer = weakref.ref(first.renderer())
     second = make_env("spatial", 0, image_size=SIZE, num_worlds=1)  # `env = make_env(...)`: `first` still bound
-    del first
-    assert first_renderer() is not None, "no reference cycle any more: release_dropped_envs may be unneeded"
+    del first  # freed now where no reference cycle holds it, else by the collection below
     second.render(second.reset(0))  # the renderer build collects
     assert first_renderer() is None
     second_renderer = weakref.ref(second.renderer())

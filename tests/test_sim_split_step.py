@@ -26,7 +26,8 @@ def _settled(env, batched: bool) -> mjx.Data:
     still = jnp.zeros((2, 7) if batched else (7,), jnp.float32).at[..., 6].set(-1.0)
     for _ in range(SETTLE_STEPS):
         state = jax.jit(step)(state, still)
-    forward = jax.vmap(env._forward) if batched else env._forward
+    forward = (lambda d: mjx.forward(env.mx, d))
+    forward = jax.vmap(forward) if batched else forward
     return jax.jit(forward)(state.data)
 
 

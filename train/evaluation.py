@@ -15,6 +15,8 @@ from __future__ import annotations
 import dataclasses
 import time
 
+from svla_jax.config_loader import ConfigError
+
 EVAL_KEYS = ("every_steps", "suite", "tasks", "trials", "max_steps", "image_size", "solver", "sim_cache")
 
 
@@ -35,10 +37,10 @@ class EvalSchedule:
         values = dict(section) if section else {}
         unknown = sorted(set(values) - set(EVAL_KEYS))
         if unknown:
-            raise ValueError(f"unknown eval config key(s) {unknown}; the keys are {list(EVAL_KEYS)}")
+            raise ConfigError(f"unknown eval config key(s) {unknown}; the keys are {list(EVAL_KEYS)}")
         schedule = cls(**values)
         if schedule.every_steps < 0 or schedule.trials < 1:
-            raise ValueError(f"eval.every_steps must be >= 0 and eval.trials >= 1, got {schedule.every_steps} and "
+            raise ConfigError(f"eval.every_steps must be >= 0 and eval.trials >= 1, got {schedule.every_steps} and "
                              f"{schedule.trials}")
         return schedule
 
@@ -71,6 +73,7 @@ class TrainingEvaluator:
         suite = suite_key(schedule.suite)
         tasks = ([t.task_id for t in suite_tasks(suite, schedule.sim_cache)] if schedule.tasks == "all" else
                  [get_task(suite, item.strip(), schedule.sim_cache).task_id for item in str(schedule.tasks).split(",")])
+        tasks = list(dict.fromkeys(tasks))  # a task named twice is evaluated once
         self.suite, self.groups = suite, program_groups(suite, tasks, schedule.sim_cache)
         self.statistics, self.tokenizers = pipeline.statistics, pipeline.tokenizers
         self.pad_ids = (resolve_pad_id(pipeline.tokenizers.llm, pipeline.config.llm_pad_id, "llm_pad_id"),
@@ -79,22 +82,35 @@ class TrainingEvaluator:
                                    sim_cache=schedule.sim_cache, solver=schedule.solver)
         self.programs = None  # compiled at the first evaluation
 
-    def _policy(self, params, step: int):
+    def describe(self) -> str:
+        s = self.schedule
+        return (f"every {s.every_steps} steps, {s.suite} tasks {[t for g in self.groups for t in g]}, "
+                f"{s.trials} trials each, in {len(self.groups)} program(s)")
+
+    def _policy(self, params, step: int | None):
         from svla_jax.evaluation.policy import LoadedPolicy
 
         return LoadedPolicy(config=self.config, model_config=self.model_config, model=self.model, params=params,
                             statistics=self.statistics, tokenizers=self.tokenizers, llm_pad_id=self.pad_ids[0],
                             text_pad_id=self.pad_ids[1], source=f"{self.workdir} (training)", step=step)
 
-    def __call__(self, params, step: int) -> dict:
-        """{"step", "success_rate", "success/<suite>_<task>", "eval_seconds"} of the parameters after `step` steps."""
+    def prepare(self, params) -> float:
+        """Compiles the programs (at the start of training, so that a bad eval setting fails before any step
+        is spent); returns the seconds it took."""
         from svla_jax.evaluation.tasks import TaskProgram
 
         started = time.perf_counter()
+        policy = self._policy(params, None)
+        self.programs = [TaskProgram(policy, self.suite, group, range(self.schedule.trials), self.options)
+                         for group in self.groups]
+        return time.perf_counter() - started
+
+    def __call__(self, params, step: int) -> dict:
+        """{"step", "success_rate", "success/<suite>_<task>", "eval_seconds"} of the parameters after batch `step`
+        (0-based, as metrics.jsonl's lines count: step + 1 updates done)."""
+        started = time.perf_counter()
         if self.programs is None:
-            policy = self._policy(params, step)
-            self.programs = [TaskProgram(policy, self.suite, group, range(self.schedule.trials), self.options)
-                             for group in self.groups]
+            self.prepare(params)
         rows = [row for program in self.programs for row, _ in program.run(params, step=step)]
         record = {"step": step, "success_rate": sum(r["successes"] for r in rows) / sum(r["trials"] for r in rows)}
         record.update({f"success/{r['suite']}_{r['task_id']:02d}": r["success_rate"] for r in rows})

@@ -227,6 +227,17 @@ def train(config, workdir: str | pathlib.Path, *, batches: Callable[[int], Itera
     assets_dir = _write_assets(workdir / "assets", config, pipeline)
     iterator = pipeline.iterator(start_step=start) if batches is None else batches(start)
     rng = jax.random.PRNGKey(int(config.train.seed) + 1)
+    from train.evaluation import make_evaluator, on_one_device
+
+    evaluator = make_evaluator(config, setup.model, setup.model_config, pipeline, workdir, report)
+    if evaluator is not None:
+        try:
+            seconds = evaluator.prepare(on_one_device(merge_params(state.trainable, state.frozen)))
+        except (ValueError, KeyError) as error:  # an unknown task, more trials than initial states...
+            from svla_jax.config_loader import ConfigError
+
+            raise ConfigError(f"config.eval: {error}") from None
+        report(f"evaluation during training: {evaluator.describe()}, compiled in {seconds:.0f} s")
     logger = MetricsLogger(workdir, start, num_steps, int(config.train.global_batch_size),
                            int(_cfg(config.train, "log_every", 1)), progress=progress)
     from svla_jax.data.device_augment import augment_batch, needs_device_augmentation
@@ -239,9 +250,6 @@ def train(config, workdir: str | pathlib.Path, *, batches: Callable[[int], Itera
         # data.augment_on = "device": the pipeline decoded, the accelerator crops, resizes and jitters
         return augment_batch(batch, image_size) if needs_device_augmentation(batch) else batch
 
-    from train.evaluation import make_evaluator, on_one_device
-
-    evaluator = make_evaluator(config, setup.model, setup.model_config, pipeline, workdir, report)
     losses = []
 
     def eval_due(done: int) -> bool:

@@ -22,6 +22,7 @@ Examples:
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 
@@ -43,17 +44,20 @@ def parse(argv: list[str]):
 
 def main(argv: list[str] | None = None) -> int:
     args, overrides = parse(sys.argv[1:] if argv is None else argv)
+    try:
+        config = load_config(args.config, overrides)
+    except ConfigError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 2
+    if int((config.get("eval") or {}).get("every_steps") or 0) > 0:
+        # MJX-warp allocates outside XLA's pool (as eval.main, which sets the same): leave it room
+        os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
     from train import distributed
 
     distributed.initialize(args.coordinator, args.num_processes, args.process_id)
     from svla_jax import compile_cache
 
     compile_cache.enable()  # a resumed or repeated run loads its compiled steps
-    try:
-        config = load_config(args.config, overrides)
-    except ConfigError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
     from svla_jax.data.errors import DataError
     from train.loop import InitFromError, NonFiniteLossError, train
 

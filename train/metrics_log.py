@@ -83,6 +83,8 @@ class MetricsLogger:
         if not self.active:
             return
         record = {**record, "time": round(time.time(), 3)}
+        # the next training line's pace counts from here, not across the evaluation
+        self._last_time, self._input_wait = time.time(), 0.0
         self._file.write(json.dumps(record) + "\n")
         self._file.flush()
         for key, value in record.items():

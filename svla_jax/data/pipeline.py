@@ -178,8 +178,7 @@ class DataPipeline:
         self.on_device = config.augment and (config.augment_on == "device" or (
             config.augment_on == "auto" and __import__("jax").default_backend() != "cpu"))
         # device augmentation takes every image at one size: the first stored image's (others are resized to it)
-        self.stored_size = (image_transforms.decode_image(self._images[0][0]).shape[0]
-                            if self.on_device and len(self._images[0]) else None)
+        self.stored_size = self._stored_size() if self.on_device else None
         self.num_workers = config.num_workers or os.cpu_count() or 1
         self._pool: concurrent.futures.ThreadPoolExecutor | None = None
         self._pool_lock = threading.Lock()
@@ -238,6 +237,14 @@ class DataPipeline:
         text_pad = resolve_pad_id(self.tokenizers.text, config.text_pad_id, "text_pad_id")
         self._prompt_tokens, self._prompt_mask = tokenize_prompts(self.tokenizers.llm, instructions, config.prompt_len, llm_pad)
         self._text_tokens, self._text_mask = tokenize_instructions(self.tokenizers.text, instructions, config.text_len, text_pad)
+
+    def _stored_size(self) -> int:
+        """The side of the first stored image of each view, for data.augment_on = "device"; both must agree."""
+        sides = {VIEWS[v]: image_transforms.decode_image(column[0]).shape[:2] for v, column in enumerate(self._images)}
+        if len(set(sides.values())) != 1 or next(iter(sides.values()))[0] != next(iter(sides.values()))[1]:
+            raise DataConfigError(f"data.augment_on = 'device' needs square views of one size; the first stored "
+                                  f"images are {sides}: use data.augment_on = 'host'")
+        return int(next(iter(sides.values()))[0])
 
     # ----------------------------------------------------------------------------------------- batches
 

@@ -38,19 +38,28 @@ class EvalOptions:
 
 
 def program_groups(suite: str, task_ids: Sequence[int], cache_dir=None) -> list[list[int]]:
-    """The tasks of `suite` that can share one program ([task_ids] when all can), else one group per task."""
+    """The tasks of `suite` in groups that can each share one program (svla_jax/sim/variants.py), in task order:
+    each task joins the first group whose scenes it is compatible with (LIBERO-Spatial and LIBERO-Goal: one
+    group; LIBERO-10: the tasks of each scene together; LIBERO-Object: one group per task)."""
     from svla_jax.sim.scene import load_scene
     from svla_jax.sim.variants import IncompatibleScenesError, differing_fields
 
-    task_ids = list(task_ids)
-    if len(task_ids) < 2:
-        return [task_ids] if task_ids else []
-    try:
-        differing_fields([load_scene(suite, t, cache_dir) for t in task_ids])
-    except IncompatibleScenesError as why:
-        print(f"{suite}: one program per task ({why})", file=sys.stderr)
-        return [[t] for t in task_ids]
-    return [task_ids]
+    groups: list[list[int]] = []
+    scenes = {}
+    for task in task_ids:
+        scenes[task] = load_scene(suite, task, cache_dir)
+        for group in groups:
+            try:
+                differing_fields([scenes[group[0]], scenes[task]])  # against the group's first: the others are too
+            except IncompatibleScenesError:
+                continue
+            group.append(task)
+            break
+        else:
+            groups.append([task])
+    if len(groups) > 1:
+        print(f"{suite}: {len(groups)} programs for {len(task_ids)} tasks ({groups})", file=sys.stderr)
+    return groups
 
 
 def evaluate_task(policy, suite: str, task_id: int, trial_ids: Sequence[int], options: EvalOptions,
@@ -131,7 +140,9 @@ class TaskProgram:
         self.trace_seconds = time.perf_counter() - t0  # tracing and lowering: what a compile-cache hit still pays
         self.compiled = lowered.compile()
         self.compile_seconds = time.perf_counter() - t0
-        self.policy, self.suite, self.task_ids, self.scenes, self.env = policy, suite, task_ids, scenes, env
+        # not the policy itself: its params would stay alive with the program
+        self.source, self.step = policy.source, policy.step
+        self.suite, self.task_ids, self.scenes, self.env = suite, task_ids, scenes, env
         self.trial_ids, self.protocol, self.video_trials = trial_ids, protocol, video_trials
         self.center_crop, self.stats_name, self.options = center_crop, stats_name, options
         self.runs = 0
@@ -146,8 +157,9 @@ class TaskProgram:
         seconds = time.perf_counter() - t0
         compile_s = self.compile_seconds if self.runs == 0 else 0.0  # later runs reuse the program
         self.runs += 1
+        trace_s = self.trace_seconds if self.runs == 1 else 0.0
         program = {"tasks": self.task_ids, "worlds": int(env.num_worlds), "seconds": seconds,
-                   "compile_seconds": compile_s, "trace_seconds": self.trace_seconds}
+                   "compile_seconds": compile_s, "trace_seconds": trace_s}
         trials, video_trials = len(trial_ids), self.video_trials
         share = 1.0 / len(self.scenes)
         results = []
@@ -168,7 +180,7 @@ class TaskProgram:
                       file=sys.stderr)
             env_steps = trials * (protocol.wait_steps + protocol.num_queries * protocol.exec_steps)
             row = {"suite": suite, "task_id": task_id, "task": scene.task.name, "language": scene.task.language,
-                   "checkpoint": self.policy.source, "step": self.policy.step if step is None else step,
+                   "checkpoint": self.source, "step": self.step if step is None else step,
                    "trials": trials, "successes": int(success.sum()), "success_rate": float(success.mean()),
                    "trial_ids": trial_ids.tolist(),
                    "success_steps": np.asarray(result.success_step)[worlds].tolist(),
@@ -178,7 +190,7 @@ class TaskProgram:
                    "image_size": self.options.image_size, "center_crop": self.center_crop,
                    "statistics": self.stats_name, "env_steps": int(env_steps),
                    "seconds": seconds * share, "compile_seconds": compile_s * share,
-                   "trace_seconds": self.trace_seconds * share, "env_steps_per_s": env_steps / (seconds * share),
+                   "trace_seconds": trace_s * share, "env_steps_per_s": env_steps / (seconds * share),
                    "solver": env.solver, "program": program, "devices": [str(jax.devices()[0])]}
             video = np.asarray(result.video)[:, v * video_trials:(v + 1) * video_trials]
             arrays = {"final_frames": np.asarray(result.final_frames)[worlds], "success": success, "video": video}

@@ -248,7 +248,6 @@ class Env:
         if min(self.contacts_per_world, self.constraints_per_world) < 1:
             raise ValueError(f"contacts_per_world and constraints_per_world must be >= 1, got "
                              f"{contacts_per_world} and {constraints_per_world}")
-        self._forward = lambda mx, d: mjx.forward(mx, d)
         if substep not in SUBSTEP_MODES:
             raise ValueError(f"substep must be one of {SUBSTEP_MODES}, got {substep!r}")
         if substep == "split":
@@ -299,7 +298,7 @@ class Env:
             geom_xpos, geom_xmat = self._variant_geom_poses
             data = data.replace(geom_xpos=geom_xpos[variant], geom_xmat=geom_xmat[variant])
         model_fields = {name: table[variant] for name, table in self._variant_fields.items()}
-        data = self._forward(self._model(model_fields), data)
+        data = mjx.forward(self._model(model_fields), data)
         return State(data=data, goal_ori=jnp.asarray(self.meta["osc"]["initial_goal_ori"], jnp.float32),
                      finger_action=jnp.zeros(2, jnp.float32), step=jnp.zeros((), jnp.int32),
                      bad_action=jnp.zeros((), bool), stale_controller=jnp.ones((), bool), variant=variant,
@@ -341,7 +340,7 @@ class Env:
             if self.substep_mode == "split":  # d holds step1 at the current state (reset: forward)
                 d = split_step.step1(mx, split_step.step2(mx, d))
             else:
-                d = self._forward(mx, mjx.step(mx, d))
+                d = mjx.forward(mx, mjx.step(mx, d))
             return (d, fingers), None
 
         firsts = jnp.arange(self.substeps) == 0

@@ -27,6 +27,21 @@ CACHE_VERSION = 2
 CAMERAS = ("agentview", "robot0_eye_in_hand")
 
 
+def model_arrays(mj_model) -> dict[str, np.ndarray]:
+    """{name: array} of every NumPy array field of an MjModel (what a model is made of, names included)."""
+    fields = {}
+    for name in dir(mj_model):
+        if name.startswith("_"):
+            continue
+        try:
+            value = getattr(mj_model, name)
+        except Exception:  # noqa: BLE001  (properties that raise for some models)
+            continue
+        if isinstance(value, np.ndarray):
+            fields[name] = value
+    return fields
+
+
 def default_cache_dir() -> pathlib.Path:
     """$SVLA_SIM_CACHE, else ~/.cache/svla_jax/sim."""
     return pathlib.Path(os.environ.get("SVLA_SIM_CACHE", pathlib.Path.home() / ".cache" / "svla_jax" / "sim"))

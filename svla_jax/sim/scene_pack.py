@@ -24,6 +24,7 @@ import sys
 import numpy as np
 
 from svla_jax.atomic_file import atomic_path
+from svla_jax.sim.scene import model_arrays
 
 # MjModel arrays above this size are stored once per pack, by content
 SHARED_ARRAY_BYTES = 1 << 20
@@ -31,17 +32,8 @@ MANIFEST = "pack.json"
 
 
 def _large_fields(mj_model, min_bytes: int = SHARED_ARRAY_BYTES) -> dict[str, np.ndarray]:
-    fields = {}
-    for name in dir(mj_model):
-        if name.startswith("_"):
-            continue
-        try:
-            value = getattr(mj_model, name)
-        except Exception:  # noqa: BLE001  (properties that raise for some models)
-            continue
-        if isinstance(value, np.ndarray) and value.nbytes >= min_bytes and value.flags.writeable:
-            fields[name] = value
-    return fields
+    return {name: value for name, value in model_arrays(mj_model).items()
+            if value.nbytes >= min_bytes and value.flags.writeable}
 
 
 def _write_parts(data: bytes, path: pathlib.Path, part_bytes: int) -> list[str]:

@@ -13,31 +13,38 @@ from __future__ import annotations
 import mujoco
 import numpy as np
 
+from svla_jax.sim.scene import model_arrays
+
 
 class IncompatibleScenesError(ValueError):
     """The scenes differ in a model field that cannot vary per world."""
 
 
-def _model_arrays(mj_model) -> dict[str, np.ndarray]:
-    fields = {}
-    for name in dir(mj_model):
-        if name.startswith("_"):
-            continue
-        try:
-            value = getattr(mj_model, name)
-        except Exception:  # noqa: BLE001  (properties that raise for some models)
-            continue
-        if isinstance(value, np.ndarray):
-            fields[name] = value
-    return fields
+# The fields a world may carry its own values of: poses, which mujoco_warp reads per world (MJX marks them
+# batchable, `_BATCH_DIM`) and the env sets the static geoms' poses from at reset. Others that MJX could batch
+# (colours, sizes, materials, lights) the renderer would still take from the first scene.
+PER_WORLD_FIELDS = ("body_pos", "body_quat", "geom_pos", "geom_quat")
+# meta the env reads from the first scene for every world; a task's own identity and goal may differ
+PER_TASK_META = ("task_id", "task_name", "language", "goal")
 
 
 def batchable_fields() -> set[str]:
-    """Model fields mujoco_warp (through MJX) accepts with a leading world axis."""
+    """PER_WORLD_FIELDS that mujoco_warp (through MJX) accepts with a leading world axis."""
     from mujoco.mjx.warp import types as mjx_warp_types
 
     table = mjx_warp_types._BATCH_DIM["Model"]  # noqa: SLF001  (MJX's own record of which fields batch)
-    return {name for name, batched in table.items() if batched is True}
+    return {name for name in PER_WORLD_FIELDS if table.get(name) is True}
+
+
+def _numbers(struct) -> dict[str, np.ndarray]:
+    """The numeric attributes of an MjOption or MjStatistic."""
+    out = {}
+    for name in dir(struct):
+        if not name.startswith("_"):
+            value = getattr(struct, name)
+            if isinstance(value, (int, float, np.ndarray)):
+                out[name] = np.asarray(value)
+    return out
 
 
 def differing_fields(scenes) -> dict[str, np.ndarray]:
@@ -46,7 +53,7 @@ def differing_fields(scenes) -> dict[str, np.ndarray]:
     Raises IncompatibleScenesError if they differ in sizes, in a field that cannot vary per world, in their
     robot or controller set-up, or in their number of packaged initial states."""
     base = scenes[0]
-    base_arrays = _model_arrays(base.mj_model)
+    base_arrays = model_arrays(base.mj_model)
     allowed = batchable_fields()
     differing: dict[str, list[np.ndarray]] = {}
     for scene in scenes[1:]:
@@ -54,10 +61,7 @@ def differing_fields(scenes) -> dict[str, np.ndarray]:
         if scene.init_states.shape != base.init_states.shape:
             raise IncompatibleScenesError(f"{where}: initial states {scene.init_states.shape} and "
                                           f"{base.init_states.shape}")
-        for key in ("osc", "arm_qpos_adr", "arm_dof_adr", "gripper_qpos_adr", "eef_site_id", "camera_ids"):
-            if scene.meta[key] != base.meta[key]:
-                raise IncompatibleScenesError(f"{where}: the robot's meta['{key}'] differs")
-        for name, value in _model_arrays(scene.mj_model).items():
+        for name, value in model_arrays(scene.mj_model).items():
             ref = base_arrays.get(name)
             if ref is not None and ref.shape == value.shape and np.array_equal(ref, value):
                 continue
@@ -67,8 +71,17 @@ def differing_fields(scenes) -> dict[str, np.ndarray]:
                 raise IncompatibleScenesError(f"{where}: model field {name} has shape "
                                               f"{None if ref is None else ref.shape} and {value.shape}")
             if name not in allowed:
-                raise IncompatibleScenesError(f"{where}: model field {name} differs and cannot vary per world")
+                raise IncompatibleScenesError(f"{where}: model field {name} differs and cannot vary per world "
+                                              f"(only {', '.join(sorted(allowed))} can)")
             differing.setdefault(name, [])
+        for key in sorted(set(base.meta) | set(scene.meta)):
+            if key not in PER_TASK_META and scene.meta.get(key) != base.meta.get(key):
+                raise IncompatibleScenesError(f"{where}: meta['{key}'] differs (the robot, objects or controller)")
+        for struct in ("opt", "stat"):
+            ours, theirs = _numbers(getattr(base.mj_model, struct)), _numbers(getattr(scene.mj_model, struct))
+            for name in ours:
+                if not np.array_equal(ours[name], theirs.get(name)):
+                    raise IncompatibleScenesError(f"{where}: model {struct}.{name} differs")
     return {name: np.stack([getattr(s.mj_model, name) for s in scenes]) for name in sorted(differing)}
 
 
