@@ -24,8 +24,8 @@ demo: venv
 # Physics (MJX) tests run in their own session with XLA's optimisations on (see tests/conftest.py).
 # Each session spreads its test files over TEST_WORKERS processes (pytest-xdist; a file's tests stay
 # in one process, for its module fixtures; files marked with one xdist_group share a process, one after
-# the other: tests/conftest.py): most tests are bound by one core's XLA compiles, so two workers on the
-# 2-core CI machine take the suite from ~24 to ~15 min. TEST_WORKERS=0 runs serially.
+# the other: tests/conftest.py): most tests are bound by one core's XLA compiles, so two workers suit the
+# 2-core CI machine (the suite: ~24 min there). TEST_WORKERS=0 runs serially.
 SIM_TESTS := $(wildcard tests/test_sim_*.py)
 TEST_WORKERS ?= 2
 PYTEST := $(VPY) -m pytest --durations=15 -n $(TEST_WORKERS) --dist loadgroup
