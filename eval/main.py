@@ -89,15 +89,6 @@ def _suites(name: str) -> list[str]:
     return list(SUITES) if name == "all" else [suite_key(name)]
 
 
-def _task_ids(suite: str, spec: str, cache_dir=None) -> list[int]:
-    from svla_jax.sim.tasks import get_task, suite_tasks
-
-    if spec == "all":  # LIBERO's ten, or without LIBERO the cached ones (svla_jax.sim.tasks)
-        return [task.task_id for task in suite_tasks(suite, cache_dir)]
-    ids = [get_task(suite, item.strip(), cache_dir).task_id for item in spec.split(",") if item.strip()]
-    return list(dict.fromkeys(ids))  # a task named twice (by id and by name, say) is evaluated once
-
-
 class _QueryBar:
     """A progress bar over one task's policy queries, advanced from the device (jax.debug.callback)."""
 
@@ -204,9 +195,10 @@ def main(argv: list[str] | None = None) -> int:
     from eval.report import (append_result, plot_success_rates, read_results, save_task_pictures, summarize,
                              task_key, write_summary)
     from eval.workers import device_count, merge_task, plan_workers, run_workers, split_trials, workers_of
+    from svla_jax.evaluation.tasks import task_ids
 
     try:
-        plan = [(suite, task) for suite in _suites(args.suite) for task in _task_ids(suite, args.tasks, args.sim_cache)]
+        plan = [(suite, task) for suite in _suites(args.suite) for task in task_ids(suite, args.tasks, args.sim_cache)]
         from svla_jax.sim.env import SOLVER_PRESETS
 
         if args.solver not in SOLVER_PRESETS:

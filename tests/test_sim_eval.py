@@ -202,10 +202,11 @@ def test_bad_arguments_are_named(run_dir, tmp_path, capsys, extra, message):
 
 
 def test_a_task_named_twice_is_evaluated_once():
+    from svla_jax.evaluation.tasks import task_ids
     from svla_jax.sim import list_tasks
 
     name = list_tasks("spatial")[1]
-    assert eval_main._task_ids("spatial", f"0, 1,0,{name}") == [0, 1]
+    assert task_ids("spatial", f"0, 1,0,{name}") == [0, 1]
 
 
 def test_missing_or_weights_only_checkpoints_are_explained(tmp_path, capsys):

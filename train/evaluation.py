@@ -5,7 +5,7 @@
 
 Every `every_steps` steps (and after the last) train.main runs the suite's tasks by the protocol (SPEC section 4,
 svla_jax.evaluation) on the parameters it holds: no checkpoint round trip, the same devices. The programs are
-compiled at the first evaluation and reused (the parameters keep their shapes). Each evaluation appends one line
+compiled before the first step (a bad setting fails there) and reused (the parameters keep their shapes). Each evaluation appends one line
 to metrics.jsonl ({"step", "success_rate", "success/<suite>_<task>", "eval_seconds", "time"}), writes the same
 scalars to TensorBoard under eval/, and training_curve.png gains a success panel. Off where the simulator
 (mujoco, mujoco-mjx, warp-lang) is not installed, with one line saying so.
@@ -16,9 +16,6 @@ import dataclasses
 import time
 
 from svla_jax.config_loader import ConfigError
-
-EVAL_KEYS = ("every_steps", "suite", "tasks", "trials", "max_steps", "image_size", "solver", "sim_cache")
-
 
 @dataclasses.dataclass(frozen=True)
 class EvalSchedule:
@@ -35,9 +32,10 @@ class EvalSchedule:
     def from_config(cls, config) -> "EvalSchedule":
         section = config.get("eval") if hasattr(config, "get") else None
         values = dict(section) if section else {}
-        unknown = sorted(set(values) - set(EVAL_KEYS))
+        keys = [field.name for field in dataclasses.fields(cls)]
+        unknown = sorted(set(values) - set(keys))
         if unknown:
-            raise ConfigError(f"unknown eval config key(s) {unknown}; the keys are {list(EVAL_KEYS)}")
+            raise ConfigError(f"unknown eval config key(s) {unknown}; the keys are {keys}")
         schedule = cls(**values)
         if schedule.every_steps < 0 or schedule.trials < 1:
             raise ConfigError(f"eval.every_steps must be >= 0 and eval.trials >= 1, got {schedule.every_steps} and "
@@ -65,22 +63,20 @@ class TrainingEvaluator:
 
     def __init__(self, schedule: EvalSchedule, config, model, model_config, pipeline, workdir):
         from svla_jax.data.tokenization import resolve_pad_id
-        from svla_jax.evaluation.tasks import EvalOptions, program_groups
-        from svla_jax.sim.tasks import get_task, suite_key, suite_tasks
+        from svla_jax.evaluation.tasks import EvalOptions, program_groups, task_ids
+        from svla_jax.sim.tasks import suite_key
 
         self.schedule, self.config, self.model, self.model_config = schedule, config, model, model_config
         self.workdir = workdir
         suite = suite_key(schedule.suite)
-        tasks = ([t.task_id for t in suite_tasks(suite, schedule.sim_cache)] if schedule.tasks == "all" else
-                 [get_task(suite, item.strip(), schedule.sim_cache).task_id for item in str(schedule.tasks).split(",")])
-        tasks = list(dict.fromkeys(tasks))  # a task named twice is evaluated once
+        tasks = task_ids(suite, schedule.tasks, schedule.sim_cache)
         self.suite, self.groups = suite, program_groups(suite, tasks, schedule.sim_cache)
         self.statistics, self.tokenizers = pipeline.statistics, pipeline.tokenizers
         self.pad_ids = (resolve_pad_id(pipeline.tokenizers.llm, pipeline.config.llm_pad_id, "llm_pad_id"),
                         resolve_pad_id(pipeline.tokenizers.text, pipeline.config.text_pad_id, "text_pad_id"))
         self.options = EvalOptions(max_steps=schedule.max_steps, image_size=schedule.image_size, video_trials=0,
                                    sim_cache=schedule.sim_cache, solver=schedule.solver)
-        self.programs = None  # compiled at the first evaluation
+        self.programs = None  # compiled by prepare()
 
     def describe(self) -> str:
         s = self.schedule

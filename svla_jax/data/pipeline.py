@@ -240,11 +240,12 @@ class DataPipeline:
 
     def _stored_size(self) -> int:
         """The side of the first stored image of each view, for data.augment_on = "device"; both must agree."""
-        sides = {VIEWS[v]: image_transforms.decode_image(column[0]).shape[:2] for v, column in enumerate(self._images)}
-        if len(set(sides.values())) != 1 or next(iter(sides.values()))[0] != next(iter(sides.values()))[1]:
+        shapes = {VIEWS[v]: image_transforms.decode_image(column[0]).shape[:2] for v, column in enumerate(self._images)}
+        sides = {side for shape in shapes.values() for side in shape}  # one side: square views of one size
+        if len(sides) != 1:
             raise DataConfigError(f"data.augment_on = 'device' needs square views of one size; the first stored "
-                                  f"images are {sides}: use data.augment_on = 'host'")
-        return int(next(iter(sides.values()))[0])
+                                  f"images are {shapes}: use data.augment_on = 'host'")
+        return int(sides.pop())
 
     # ----------------------------------------------------------------------------------------- batches
 

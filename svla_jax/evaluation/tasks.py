@@ -1,7 +1,7 @@
 """LIBERO tasks' trials as one jitted rollout: env, prompts, policy I/O, protocol, numbers out.
 
-    row, arrays = evaluate_task(policy, "spatial", 0, trial_ids=range(50), options=options)
     results = evaluate_tasks(policy, "spatial", range(10), trial_ids=range(50), options=options)  # one program
+    for row, arrays in results: ...
 
 `row` is a task's JSON result line (success rate, steps to success, speed, what was run); `arrays` holds
 what the report pictures are made of (final frames, success, video), so that results computed in
@@ -37,6 +37,17 @@ class EvalOptions:
     sleep: bool = False  # MuJoCo island sleeping (svla_jax.sim.env.solver_model)
 
 
+def task_ids(suite: str, spec: str, cache_dir=None) -> list[int]:
+    """The tasks `spec` names in `suite`: 'all' (LIBERO's ten, or without LIBERO the cached ones), or comma-separated
+    ids or names; a task named twice (by id and by name, say) is listed once."""
+    from svla_jax.sim.tasks import get_task, suite_tasks
+
+    if spec == "all":
+        return [task.task_id for task in suite_tasks(suite, cache_dir)]
+    ids = [get_task(suite, item.strip(), cache_dir).task_id for item in str(spec).split(",") if item.strip()]
+    return list(dict.fromkeys(ids))
+
+
 def program_groups(suite: str, task_ids: Sequence[int], cache_dir=None) -> list[list[int]]:
     """The tasks of `suite` in groups that can each share one program (svla_jax/sim/variants.py), in task order:
     each task joins the first group whose scenes it is compatible with (LIBERO-Spatial and LIBERO-Goal: one
@@ -60,16 +71,6 @@ def program_groups(suite: str, task_ids: Sequence[int], cache_dir=None) -> list[
     if len(groups) > 1:
         print(f"{suite}: {len(groups)} programs for {len(task_ids)} tasks ({groups})", file=sys.stderr)
     return groups
-
-
-def evaluate_task(policy, suite: str, task_id: int, trial_ids: Sequence[int], options: EvalOptions,
-                  progress: Callable | None = None, on_start: Callable[[int], None] | None = None):
-    """Runs trials `trial_ids` (LIBERO's packaged initial states of those indices) as parallel worlds.
-
-    progress(query_index) is called after each policy query; on_start(num_queries) once compiled.
-    Returns (row, {'final_frames', 'success', 'video'}).
-    """
-    return evaluate_tasks(policy, suite, [task_id], trial_ids, options, progress=progress, on_start=on_start)[0]
 
 
 def evaluate_tasks(policy, suite: str, task_ids: Sequence[int], trial_ids: Sequence[int], options: EvalOptions,
@@ -155,9 +156,9 @@ class TaskProgram:
         t0 = time.perf_counter()
         result = jax.device_get(jax.block_until_ready(self.compiled(params, self.indices)))
         seconds = time.perf_counter() - t0
-        compile_s = self.compile_seconds if self.runs == 0 else 0.0  # later runs reuse the program
+        first = self.runs == 0  # later runs reuse the program: no tracing or compiling to count
         self.runs += 1
-        trace_s = self.trace_seconds if self.runs == 1 else 0.0
+        compile_s, trace_s = (self.compile_seconds, self.trace_seconds) if first else (0.0, 0.0)
         program = {"tasks": self.task_ids, "worlds": int(env.num_worlds), "seconds": seconds,
                    "compile_seconds": compile_s, "trace_seconds": trace_s}
         trials, video_trials = len(trial_ids), self.video_trials
